@@ -1,0 +1,522 @@
+"""Linear state-feedback designs on the hover linearization (seed 000 chapter 2, seed 001).
+
+Every design returns a :class:`Design`: the gain K (rows = inputs, columns = states, in the
+documented orders), the trim input, the closed-loop poles and a per-loop analysis (zeta, wn, time
+constant, step metrics) computed with python-control's ``damp`` and ``step_info``.
+
+The control law everywhere is ``u = u_trim + u_ff - K e`` with ``e = state - reference``; for the
+integral design the extra states are the running integrals of (measured - reference).
+
+Kinds:
+- ``poles``: seed 001's pole placement, block by block (roll, pitch, yaw, vertical from one
+  (zeta, wn) pair each; lateral and longitudinal four-state blocks from the attitude pair and an
+  outer position pair).
+- ``lqr``: continuous LQR on the 12-state model; Q, R from Bryson's rule.
+- ``dlqr``: the same, discretized with a zero-order hold at the loop rate.
+- ``lqi``: LQR with integral action on x, y, z, psi.
+- ``rates``: 9 states (no body rates), inputs collective thrust and body rates.
+- ``attitude``: 6 states (position, velocity), inputs thrust, roll and pitch (yaw follows the
+  reference).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import control
+import numpy as np
+
+from .config import Config, ConfigError, ControllerConfig, DESIGN_KINDS, LoopSpec, VehicleParams
+from .model import STATE_ORDER, WRENCH_ORDER, Controllability, QuadModel, controllability, max_torques
+
+INTEGRAL_STATES = ("int_x", "int_y", "int_z", "int_psi")
+RATES_STATES = STATE_ORDER[:9]
+RATES_INPUTS = ("T", "p", "q", "r")
+ATTITUDE_STATES = ("x", "y", "z", "vx", "vy", "vz")
+ATTITUDE_INPUTS = ("T", "phi", "theta")
+
+DEFAULT_POLES = {
+    "roll": LoopSpec(0.7, 8.0), "pitch": LoopSpec(0.7, 8.0), "yaw": LoopSpec(0.8, 3.0),
+    "vertical": LoopSpec(0.9, 2.0), "lateral": LoopSpec(0.9, 1.0), "longitudinal": LoopSpec(0.9, 1.0),
+}
+# Bryson's rule defaults: the largest acceptable excursion of each state (m, rad, m/s, rad/s).
+DEFAULT_MAX_STATE = {"x": 0.5, "y": 0.5, "z": 0.3, "phi": 0.3, "theta": 0.3, "psi": 0.5,
+                     "vx": 1.0, "vy": 1.0, "vz": 0.5, "p": 2.0, "q": 2.0, "r": 1.0}
+DEFAULT_MAX_INTEGRAL = {"x": 0.5, "y": 0.5, "z": 0.3, "psi": 0.5}
+# Loops whose damping ratio is below this are flagged as poorly damped.
+MIN_GOOD_ZETA = 0.4
+# A loop faster than this fraction of the sampling frequency is flagged: a fixed-rate loop only
+# behaves like its continuous design when the poles are well below the sample rate.
+MAX_POLE_FRACTION_OF_SAMPLE = 0.1
+
+
+# --- the loops each kind reports ---------------------------------------------------------------
+
+# name -> (states of the block, input that drives it); the first state is the loop's output.
+LOOPS_BY_KIND: dict[str, dict[str, tuple[tuple[str, ...], str]]] = {
+    "wrench": {
+        "roll": (("phi", "p"), "Mx"),
+        "pitch": (("theta", "q"), "My"),
+        "yaw": (("psi", "r"), "Mz"),
+        "vertical": (("z", "vz"), "T"),
+        "lateral": (("y", "vy", "phi", "p"), "Mx"),
+        "longitudinal": (("x", "vx", "theta", "q"), "My"),
+    },
+    "rates": {
+        "roll": (("phi",), "p"),
+        "pitch": (("theta",), "q"),
+        "yaw": (("psi",), "r"),
+        "vertical": (("z", "vz"), "T"),
+        "lateral": (("y", "vy", "phi"), "p"),
+        "longitudinal": (("x", "vx", "theta"), "q"),
+    },
+    "attitude": {
+        "vertical": (("z", "vz"), "T"),
+        "lateral": (("y", "vy"), "phi"),
+        "longitudinal": (("x", "vx"), "theta"),
+    },
+}
+# The integral design adds each axis' integrator to the blocks that hold its position.
+INTEGRATOR_OF = {"y": "int_y", "x": "int_x", "z": "int_z", "psi": "int_psi"}
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One closed-loop mode: pole (rad/s, continuous equivalent), damping ratio, natural frequency."""
+
+    pole: complex
+    zeta: float
+    wn_rad_s: float
+
+    @property
+    def tau_s(self) -> float:
+        """Time constant 1 / (zeta wn) of the envelope (inf for a pole on the imaginary axis)."""
+        decay = self.zeta * self.wn_rad_s
+        return math.inf if decay <= 0 else 1.0 / decay
+
+
+@dataclass(frozen=True)
+class LoopReport:
+    name: str
+    states: tuple[str, ...]
+    input: str
+    K: np.ndarray                  # gains on ``states``
+    A_cl: np.ndarray               # closed-loop matrix of the block (discrete for dlqr)
+    B_ref: np.ndarray              # how a step in the output's reference enters the block
+    dt_s: float | None
+    poles: np.ndarray              # closed-loop eigenvalues (z-plane for dlqr)
+    modes: tuple[Mode, ...]
+    overshoot_pct: float
+    rise_s: float
+    settling_s: float
+
+    def system(self) -> control.StateSpace:
+        """Reference of the first state -> that state, through the closed loop."""
+        C = np.zeros((1, len(self.states)))
+        C[0, 0] = 1.0
+        return control.ss(self.A_cl, self.B_ref, C, 0.0, self.dt_s if self.dt_s else 0)
+
+    @property
+    def dominant(self) -> Mode:
+        """The slowest mode: it sets how the loop settles."""
+        return min(self.modes, key=lambda m: m.wn_rad_s)
+
+    @property
+    def zeta(self) -> float:
+        return self.dominant.zeta
+
+    @property
+    def worst_zeta(self) -> float:
+        return min(m.zeta for m in self.modes)
+
+    @property
+    def wn_rad_s(self) -> float:
+        return self.dominant.wn_rad_s
+
+
+@dataclass(frozen=True)
+class Design:
+    kind: str
+    state_order: tuple[str, ...]
+    input_order: tuple[str, ...]
+    K: np.ndarray                  # (n_inputs, n_states)
+    u_trim: np.ndarray             # (n_inputs,)
+    rate_hz: float
+    dt_s: float | None             # sample period of a discrete design, else None
+    A: np.ndarray                  # the design model (continuous, or discrete for dlqr)
+    B: np.ndarray
+    poles: np.ndarray              # closed-loop eigenvalues of A - B K
+    controllability: Controllability
+    loops: Mapping[str, LoopReport]
+    spec: Mapping[str, Any]        # what it was designed from
+    warnings: tuple[str, ...] = ()
+    from_gains: bool = False       # loaded from the file's [gains] table, not designed anew
+
+    @property
+    def discrete(self) -> bool:
+        return self.dt_s is not None
+
+    @property
+    def A_cl(self) -> np.ndarray:
+        return self.A - self.B @ self.K
+
+
+# --- the models of each kind ---------------------------------------------------------------------
+
+
+def wrench_model(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """A, B at hover with inputs [T, Mx, My, Mz]: seed 000 (2.13)-(2.16) in NED/FRD."""
+    return QuadModel(vehicle).hover_linearization()
+
+
+def rates_model(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """9-state model (position, Euler angles, velocity) with inputs [T, p, q, r].
+
+    At hover T^-1 = I, so the Euler rates are the commanded body rates; the flight stack's rate
+    loop is taken as ideal.
+    """
+    A12, B12 = wrench_model(vehicle)
+    A = A12[:9, :9].copy()
+    B = np.zeros((9, 4))
+    B[:, 0] = B12[:9, 0]
+    B[3:6, 1:4] = np.eye(3)
+    return A, B
+
+
+def attitude_model(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """6-state model (position, velocity) with inputs [T, phi, theta] (ideal attitude loop)."""
+    A12, B12 = wrench_model(vehicle)
+    pos_vel = [0, 1, 2, 6, 7, 8]
+    A = A12[np.ix_(pos_vel, pos_vel)]
+    B = np.zeros((6, 3))
+    B[:, 0] = B12[pos_vel, 0]
+    B[:, 1] = A12[pos_vel, 3]      # v_E' = g phi
+    B[:, 2] = A12[pos_vel, 4]      # v_N' = -g theta
+    return A, B
+
+
+def augment_integral(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Append the integrals of x, y, z, psi (d/dt int_i = state_i) to the 12-state model."""
+    n, m = A.shape[0], B.shape[1]
+    C = np.zeros((4, n))
+    for row, name in enumerate(("x", "y", "z", "psi")):
+        C[row, STATE_ORDER.index(name)] = 1.0
+    A_aug = np.block([[A, np.zeros((n, 4))], [C, np.zeros((4, 4))]])
+    B_aug = np.vstack([B, np.zeros((4, m))])
+    return A_aug, B_aug
+
+
+# --- the algebra ----------------------------------------------------------------------------------
+
+
+def second_order_poles(zeta: float, wn: float) -> np.ndarray:
+    """Roots of s^2 + 2 zeta wn s + wn^2: -zeta wn +- i wn sqrt(1 - zeta^2) (seed 001)."""
+    return np.roots([1.0, 2.0 * zeta * wn, wn * wn])
+
+
+def place(A: np.ndarray, B: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """python-control's place; Ackermann's formula for a single input with repeated poles,
+    which place (Tits-Yang) refuses."""
+    try:
+        return np.atleast_2d(control.place(A, B, poles))
+    except ValueError:
+        if B.shape[1] != 1:
+            raise
+        return np.atleast_2d(control.acker(A, B, poles))
+
+
+def bryson(names: tuple[str, ...], max_values: Mapping[str, float], overrides: Mapping[str, float]
+           ) -> np.ndarray:
+    """Diagonal weight 1 / max_i^2 (Bryson's rule); an explicit entry replaces the diagonal."""
+    diag = []
+    for name in names:
+        if name in overrides:
+            diag.append(overrides[name])
+        else:
+            diag.append(1.0 / max_values[name] ** 2)
+    return np.diag(diag)
+
+
+def default_max_input(vehicle: VehicleParams, inputs: tuple[str, ...], ccfg: ControllerConfig
+                      ) -> dict[str, float]:
+    """Bryson input limits from the vehicle: a share of the thrust headroom and torque range."""
+    headroom_n = 4 * vehicle.max_rotor_thrust_n - vehicle.hover_thrust_n
+    mx, my, mz = max_torques(vehicle)
+    rate = math.radians(ccfg.max_rate_dps)
+    tilt = math.radians(ccfg.max_tilt_deg)
+    table = {"T": 0.5 * headroom_n, "Mx": 0.3 * mx, "My": 0.3 * my, "Mz": 0.3 * mz,
+             "p": 0.5 * rate, "q": 0.5 * rate, "r": 0.3 * rate, "phi": 0.5 * tilt, "theta": 0.5 * tilt}
+    return {n: table[n] for n in inputs}
+
+
+def _modes(sys: control.StateSpace) -> tuple[Mode, ...]:
+    wn, zeta, poles = control.damp(sys, doprint=False)
+    return tuple(Mode(complex(p), float(z), float(w)) for w, z, p in zip(wn, zeta, poles))
+
+
+def analyse_loop(name: str, states: tuple[str, ...], input_name: str, state_order: tuple[str, ...],
+                 input_order: tuple[str, ...], A: np.ndarray, B: np.ndarray, K: np.ndarray,
+                 dt_s: float | None) -> LoopReport:
+    """Closed loop of one block, its modes and the step response of its output to its reference."""
+    idx = [state_order.index(s) for s in states]
+    j = input_order.index(input_name)
+    A_b = A[np.ix_(idx, idx)]
+    B_b = B[idx, j:j + 1]
+    K_b = K[j:j + 1, idx]
+    A_cl = A_b - B_b @ K_b
+    # A step in the reference of the first state: u = -K (x - r e1), and an integrator of that
+    # state integrates (x - r).
+    B_r = B_b * K_b[0, 0]
+    integ = INTEGRATOR_OF.get(states[0])
+    if integ in states:
+        k = states.index(integ)
+        B_r = B_r.copy()
+        B_r[k, 0] -= dt_s if dt_s else 1.0
+    report = LoopReport(name=name, states=states, input=input_name, K=K_b[0].copy(), A_cl=A_cl,
+                        B_ref=B_r, dt_s=dt_s, poles=np.linalg.eigvals(A_cl), modes=(),
+                        overshoot_pct=math.nan, rise_s=math.nan, settling_s=math.nan)
+    sys = report.system()
+    modes = _modes(sys)
+    if np.all(np.abs(report.poles) < 1.0) if dt_s else np.all(report.poles.real < 0):
+        info = control.step_info(sys, SettlingTimeThreshold=0.02)
+        overshoot, rise, settling = info["Overshoot"], info["RiseTime"], info["SettlingTime"]
+    else:  # a loop that does not settle has no step metrics
+        overshoot, rise, settling = math.nan, math.nan, math.nan
+    return dataclasses.replace(report, modes=modes, overshoot_pct=float(overshoot), rise_s=float(rise),
+                               settling_s=float(settling))
+
+
+def _loop_family(kind: str) -> str:
+    return "rates" if kind == "rates" else "attitude" if kind == "attitude" else "wrench"
+
+
+def _loops(kind: str, state_order, input_order, A, B, K, dt_s) -> dict[str, LoopReport]:
+    out = {}
+    for name, (states, inp) in LOOPS_BY_KIND[_loop_family(kind)].items():
+        if kind == "lqi" and name in ("lateral", "longitudinal", "vertical", "yaw"):
+            states = states + (INTEGRATOR_OF[states[0]],)
+        out[name] = analyse_loop(name, states, inp, state_order, input_order, A, B, K, dt_s)
+    return out
+
+
+def _warnings(loops: Mapping[str, LoopReport], rate_hz: float, ctrb: Controllability) -> list[str]:
+    out = []
+    if not ctrb.controllable:
+        out.append(ctrb.describe())
+    w_sample = 2 * math.pi * rate_hz
+    for loop in loops.values():
+        if loop.worst_zeta < MIN_GOOD_ZETA:
+            out.append(f"{loop.name}: poorly damped (zeta = {loop.worst_zeta:.2f} < {MIN_GOOD_ZETA})")
+        fastest = max(m.wn_rad_s for m in loop.modes)
+        if fastest > MAX_POLE_FRACTION_OF_SAMPLE * w_sample:
+            out.append(f"{loop.name}: too fast for the loop rate (wn = {fastest:.1f} rad/s > "
+                       f"{MAX_POLE_FRACTION_OF_SAMPLE:g} x 2 pi x {rate_hz:g} Hz = "
+                       f"{MAX_POLE_FRACTION_OF_SAMPLE * w_sample:.1f} rad/s)")
+    return out
+
+
+# --- the designs -----------------------------------------------------------------------------------
+
+
+def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig) -> Design:
+    """Seed 001: second-order loops from (zeta, wn); four-state blocks from two pairs."""
+    A, B = wrench_model(vehicle)
+    spec = {name: ccfg.poles.get(name, DEFAULT_POLES[name]) for name in DEFAULT_POLES}
+    K = np.zeros((4, 12))
+    blocks = {
+        "lateral": (LOOPS_BY_KIND["wrench"]["lateral"], ("roll", "lateral")),
+        "longitudinal": (LOOPS_BY_KIND["wrench"]["longitudinal"], ("pitch", "longitudinal")),
+        "vertical": (LOOPS_BY_KIND["wrench"]["vertical"], ("vertical",)),
+        "yaw": (LOOPS_BY_KIND["wrench"]["yaw"], ("yaw",)),
+    }
+    for (states, inp), pairs in blocks.values():
+        idx = [STATE_ORDER.index(s) for s in states]
+        j = WRENCH_ORDER.index(inp)
+        poles = np.concatenate([second_order_poles(spec[p].zeta, spec[p].wn_rad_s) for p in pairs])
+        K[j, idx] = place(A[np.ix_(idx, idx)], B[idx, j:j + 1], poles)[0]
+    loops = _loops("poles", STATE_ORDER, WRENCH_ORDER, A, B, K, None)
+    # The roll and pitch entries report the attitude loop designed alone (seed 001's example);
+    # inside the four-state block the same pair is kept and the position pair added.
+    for name, (states, inp) in (("roll", (("phi", "p"), "Mx")), ("pitch", (("theta", "q"), "My"))):
+        idx = [STATE_ORDER.index(s) for s in states]
+        j = WRENCH_ORDER.index(inp)
+        Kb = place(A[np.ix_(idx, idx)], B[idx, j:j + 1],
+                   second_order_poles(spec[name].zeta, spec[name].wn_rad_s))
+        Kfull = np.zeros_like(K)
+        Kfull[j, idx] = Kb[0]
+        loops[name] = analyse_loop(name, states, inp, STATE_ORDER, WRENCH_ORDER, A, B, Kfull, None)
+    return _finish("poles", STATE_ORDER, WRENCH_ORDER, vehicle, ccfg, A, B, K, None, loops,
+                   {"poles": {k: {"zeta": v.zeta, "wn": v.wn_rad_s} for k, v in spec.items()}},
+                   A, B)
+
+
+def _lqr_weights(states, inputs, vehicle, ccfg, integral=False):
+    max_state = {**DEFAULT_MAX_STATE, **ccfg.max_state}
+    if integral:
+        max_state.update({f"int_{k}": v for k, v in {**DEFAULT_MAX_INTEGRAL, **ccfg.max_integral}.items()})
+    # A file may carry limits for several designs' inputs; each design takes the ones it has.
+    max_input = {**default_max_input(vehicle, inputs, ccfg),
+                 **{k: v for k, v in ccfg.max_input.items() if k in inputs}}
+    Q = bryson(states, max_state, ccfg.q)
+    R = bryson(inputs, max_input, ccfg.r)
+    spec = {"max_state": {s: max_state[s] for s in states}, "max_input": max_input,
+            "q": dict(ccfg.q), "r": dict(ccfg.r)}
+    return Q, R, spec
+
+
+def design_lqr(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str = "lqr") -> Design:
+    """LQR (continuous), DLQR (zero-order hold at the loop rate) or LQI on the hover model."""
+    A, B = wrench_model(vehicle)
+    states, inputs = STATE_ORDER, WRENCH_ORDER
+    if kind == "lqi":
+        A, B = augment_integral(A, B)
+        states = STATE_ORDER + INTEGRAL_STATES
+    Q, R, spec = _lqr_weights(states, inputs, vehicle, ccfg, integral=(kind == "lqi"))
+    A_c, B_c = A, B
+    dt_s = None
+    if kind == "dlqr":
+        dt_s = 1.0 / ccfg.rate_hz
+        sysd = control.c2d(control.ss(A, B, np.eye(len(states)), 0), dt_s, method="zoh")
+        A, B = np.asarray(sysd.A), np.asarray(sysd.B)
+        K, _, _ = control.dlqr(A, B, Q, R)
+    else:
+        K, _, _ = control.lqr(A, B, Q, R)
+    K = np.asarray(K)
+    loops = _loops(kind, states, inputs, A, B, K, dt_s)
+    return _finish(kind, states, inputs, vehicle, ccfg, A, B, K, dt_s, loops, spec, A_c, B_c)
+
+
+def design_reduced(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str) -> Design:
+    """LQR on the rates (thrust + body rates) or attitude (thrust + roll, pitch) model."""
+    if kind == "rates":
+        A, B = rates_model(vehicle)
+        states, inputs = RATES_STATES, RATES_INPUTS
+    else:
+        A, B = attitude_model(vehicle)
+        states, inputs = ATTITUDE_STATES, ATTITUDE_INPUTS
+    Q, R, spec = _lqr_weights(states, inputs, vehicle, ccfg)
+    K = np.asarray(control.lqr(A, B, Q, R)[0])
+    loops = _loops(kind, states, inputs, A, B, K, None)
+    return _finish(kind, states, inputs, vehicle, ccfg, A, B, K, None, loops, spec, A, B)
+
+
+def _finish(kind, states, inputs, vehicle, ccfg, A, B, K, dt_s, loops, spec, A_c, B_c) -> Design:
+    ctrb = controllability(A_c, B_c, names=states)
+    u_trim = np.zeros(len(inputs))
+    u_trim[0] = vehicle.hover_thrust_n
+    poles = np.linalg.eigvals(A - B @ K)
+    order = np.lexsort((poles.imag, poles.real))
+    return Design(kind=kind, state_order=tuple(states), input_order=tuple(inputs), K=K, u_trim=u_trim,
+                  rate_hz=ccfg.rate_hz, dt_s=dt_s, A=A, B=B, poles=poles[order], controllability=ctrb,
+                  loops=loops, spec={"design": kind, "rate_hz": ccfg.rate_hz, **spec},
+                  warnings=tuple(_warnings(loops, ccfg.rate_hz, ctrb)))
+
+
+def design(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str | None = None) -> Design:
+    """Design the controller of kind ``kind`` (default: the config's)."""
+    kind = kind or ccfg.design
+    if kind not in DESIGN_KINDS:
+        raise ValueError(f"unknown design kind {kind!r} (one of {', '.join(DESIGN_KINDS)})")
+    if kind == "poles":
+        return design_poles(vehicle, ccfg)
+    if kind in ("lqr", "dlqr", "lqi"):
+        return design_lqr(vehicle, ccfg, kind)
+    return design_reduced(vehicle, ccfg, kind)
+
+
+def design_from_config(cfg: Config, kind: str | None = None) -> Design:
+    return design(cfg.vehicle, cfg.controller, kind)
+
+
+# --- stored gains ---------------------------------------------------------------------------------
+
+
+def vehicle_fingerprint(raw_vehicle: Mapping[str, Any]) -> str:
+    """A short hash of the [vehicle] table: stored gains are only valid for the vehicle they were
+    designed for."""
+    text = json.dumps(raw_vehicle, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def gains_table(d: Design, raw_vehicle: Mapping[str, Any]) -> dict[str, Any]:
+    """What ``offboard tune --write`` stores in the file's [gains] table."""
+    return {
+        "design": d.kind,
+        "rate_hz": d.rate_hz,
+        "vehicle_hash": vehicle_fingerprint(raw_vehicle),
+        "state_order": list(d.state_order),
+        "input_order": list(d.input_order),
+        "u_trim": [float(x) for x in d.u_trim],
+        "K": [[float(x) for x in row] for row in d.K],
+        "designed_from": json.dumps(d.spec, sort_keys=True, default=_jsonable),
+    }
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, LoopSpec):
+        return {"zeta": o.zeta, "wn": o.wn_rad_s}
+    return str(o)
+
+
+def load_or_design(cfg: Config, kind: str | None = None) -> Design:
+    """The design the file's [gains] table stores when it matches the vehicle, the kind and the
+    loop rate; otherwise a fresh design. The stored K is used as stored (no redesign)."""
+    fresh = design_from_config(cfg, kind)
+    g = cfg.gains
+    if not g:
+        return fresh
+    kind = kind or cfg.controller.design
+    try:
+        matches = (g.get("design") == kind
+                   and g.get("vehicle_hash") == vehicle_fingerprint(cfg.raw["vehicle"])
+                   # only a discrete design depends on the loop rate
+                   and (kind != "dlqr" or float(g.get("rate_hz")) == cfg.controller.rate_hz)
+                   and tuple(g.get("state_order")) == fresh.state_order
+                   and tuple(g.get("input_order")) == fresh.input_order)
+        K = np.asarray(g["K"], dtype=float)
+    except (TypeError, ValueError, KeyError) as e:
+        raise ConfigError(cfg.path, "gains", f"malformed stored gains ({e}); rerun offboard tune --write") from None
+    if not matches:
+        return fresh
+    if K.shape != fresh.K.shape or not np.all(np.isfinite(K)):
+        raise ConfigError(cfg.path, "gains.K", f"must be a finite {fresh.K.shape[0]} x {fresh.K.shape[1]} matrix")
+    loops = _loops(fresh.kind, fresh.state_order, fresh.input_order, fresh.A, fresh.B, K, fresh.dt_s)
+    poles = np.linalg.eigvals(fresh.A - fresh.B @ K)
+    order = np.lexsort((poles.imag, poles.real))
+    return Design(kind=fresh.kind, state_order=fresh.state_order, input_order=fresh.input_order, K=K,
+                  u_trim=fresh.u_trim, rate_hz=fresh.rate_hz, dt_s=fresh.dt_s, A=fresh.A, B=fresh.B,
+                  poles=poles[order], controllability=fresh.controllability, loops=loops,
+                  spec=json.loads(g.get("designed_from", "{}")),
+                  warnings=tuple(_warnings(loops, fresh.rate_hz, fresh.controllability)), from_gains=True)
+
+
+# --- modal analysis (seed 001) ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ModalResponse:
+    """x(t) = e^{A t} x0 = sum_i k_i e^{lambda_i t} v_i for one initial condition."""
+
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray       # columns v_i
+    coefficients: np.ndarray       # k_i with x0 = V k
+    t_s: np.ndarray
+    x: np.ndarray                  # (n_states, len(t_s)), from python-control's initial_response
+
+
+def modal_response(A_cl: np.ndarray, x0: np.ndarray, t_s: np.ndarray) -> ModalResponse:
+    lam, V = np.linalg.eig(A_cl)
+    k = np.linalg.solve(V, x0.astype(complex))
+    resp = control.initial_response(control.ss(A_cl, np.zeros((len(x0), 1)), np.eye(len(x0)), 0),
+                                    T=t_s, X0=x0)
+    return ModalResponse(lam, V, k, np.asarray(resp.time), np.asarray(resp.states))
+
+
+def modal_sum(m: ModalResponse) -> np.ndarray:
+    """The modal form evaluated on m.t_s (real part; imaginary parts cancel in conjugate pairs)."""
+    terms = m.eigenvectors[:, :, None] * (m.coefficients[:, None] * np.exp(np.outer(m.eigenvalues, m.t_s)))[None]
+    return terms.sum(axis=1).real

@@ -1,0 +1,158 @@
+"""One state estimate from several MAVLink messages, each part with its arrival time.
+
+Both link backends feed it (from their receive thread); the loop reads it. A state is *fresh*
+for the loop when both its attitude and its position parts were updated since the loop last
+used one: with one ATTITUDE_QUATERNION and one LOCAL_POSITION_NED per simulator step (lockstep)
+that is exactly one control step per vehicle step, and no setpoint is ever computed twice from
+the same measurement.
+
+Clocks: ``t_local_s`` is this process's ``time.monotonic()``; ``vehicle_time_s`` is the
+vehicle's ``time_boot_ms`` / 1000, which trajectories follow (so lockstep and ``--speed N`` work).
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..frames import euler_to_quat, quat_to_rot
+from ..state import VehicleState
+
+# ATTITUDE is used only while ATTITUDE_QUATERNION has not been seen for this long (s): both
+# carry the same estimate and taking both would count one measurement twice.
+PREFERRED_SOURCE_HOLD_S = 0.5
+MAV_FRAME_BODY_FRD = 12
+
+
+@dataclass(frozen=True)
+class StateSample:
+    """A snapshot for the loop: the state (with ages filled), the vehicle clock, a freshness mark."""
+
+    state: VehicleState
+    vehicle_time_s: float
+    mark: tuple[int, int]               # (attitude updates, position updates) so far
+
+    def is_newer_than(self, mark: tuple[int, int] | None) -> bool:
+        return mark is None or (self.mark[0] > mark[0] and self.mark[1] > mark[1])
+
+
+class StateAssembler:
+    """Thread-safe store of the latest attitude, rates, position and velocity."""
+
+    def __init__(self, clock=time.monotonic):
+        self._clock = clock
+        self._cond = threading.Condition()
+        self._quat: np.ndarray | None = None
+        self._rates = np.zeros(3)
+        self._pos: np.ndarray | None = None
+        self._vel = np.zeros(3)
+        self._att_t = self._pos_t = -math.inf
+        self._att_vt = self._pos_vt = 0.0
+        self._att_n = self._pos_n = 0
+        self._quat_source_t = -math.inf
+        self._lpn_t = -math.inf
+        self.rejected = 0                # messages with NaN/inf fields, dropped
+
+    # --- feeding (receive thread) --------------------------------------------------------
+
+    def attitude(self, quat_wxyz, rates_frd_rad_s, vehicle_time_s: float, quaternion: bool = True):
+        """An attitude (and body rates) measurement. ``quaternion=False`` marks ATTITUDE, used
+        only while no ATTITUDE_QUATERNION arrives."""
+        q = np.asarray(quat_wxyz, dtype=float)
+        w = np.asarray(rates_frd_rad_s, dtype=float)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(w))) or np.linalg.norm(q) < 1e-6:
+            self.rejected += 1
+            return
+        now = self._clock()
+        with self._cond:
+            if quaternion:
+                self._quat_source_t = now
+            elif now - self._quat_source_t < PREFERRED_SOURCE_HOLD_S:
+                return
+            self._quat = q / np.linalg.norm(q)
+            self._rates = w
+            self._att_t, self._att_vt = now, float(vehicle_time_s)
+            self._att_n += 1
+            self._cond.notify_all()
+
+    def attitude_euler(self, roll_rad, pitch_rad, yaw_rad, rates_frd_rad_s, vehicle_time_s):
+        """ATTITUDE: Euler angles (3-2-1) and body rates."""
+        if not all(math.isfinite(v) for v in (roll_rad, pitch_rad, yaw_rad)):
+            self.rejected += 1
+            return
+        self.attitude(euler_to_quat(roll_rad, pitch_rad, yaw_rad), rates_frd_rad_s,
+                      vehicle_time_s, quaternion=False)
+
+    def position(self, pos_ned_m, vel_ned_m_s, vehicle_time_s: float, from_odometry: bool = False):
+        """A local position and world-frame velocity (LOCAL_POSITION_NED, or ODOMETRY while no
+        LOCAL_POSITION_NED arrives)."""
+        p = np.asarray(pos_ned_m, dtype=float)
+        v = np.asarray(vel_ned_m_s, dtype=float)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+            self.rejected += 1
+            return
+        now = self._clock()
+        with self._cond:
+            if not from_odometry:
+                self._lpn_t = now
+            elif now - self._lpn_t < PREFERRED_SOURCE_HOLD_S:
+                return
+            self._pos, self._vel = p, v
+            self._pos_t, self._pos_vt = now, float(vehicle_time_s)
+            self._pos_n += 1
+            self._cond.notify_all()
+
+    def odometry(self, pos_ned_m, quat_wxyz, vel_m_s, rates_frd_rad_s, vehicle_time_s,
+                 velocity_frame: int):
+        """ODOMETRY: a whole state; the velocity is rotated to NED when sent in body FRD."""
+        q = np.asarray(quat_wxyz, dtype=float)
+        v = np.asarray(vel_m_s, dtype=float)
+        if velocity_frame == MAV_FRAME_BODY_FRD and np.all(np.isfinite(q)) and np.linalg.norm(q) > 1e-6:
+            v = quat_to_rot(q / np.linalg.norm(q)) @ v
+        self.attitude(q, rates_frd_rad_s, vehicle_time_s, quaternion=False)
+        self.position(pos_ned_m, v, vehicle_time_s, from_odometry=True)
+
+    # --- reading (loop thread) ---------------------------------------------------------
+
+    def _snapshot_locked(self) -> StateSample | None:
+        if self._quat is None or self._pos is None:
+            return None
+        now = self._clock()
+        state = VehicleState(
+            time_s=max(self._att_t, self._pos_t), position_ned_m=self._pos.copy(),
+            velocity_ned_m_s=self._vel.copy(), attitude_quat=self._quat.copy(),
+            rates_frd_rad_s=self._rates.copy(), attitude_age_s=now - self._att_t,
+            position_age_s=now - self._pos_t)
+        return StateSample(state, max(self._att_vt, self._pos_vt), (self._att_n, self._pos_n))
+
+    def latest(self) -> StateSample | None:
+        """The newest complete state with its ages as of now, or None before both parts came."""
+        with self._cond:
+            return self._snapshot_locked()
+
+    def wait_fresh(self, mark: tuple[int, int] | None, timeout_s: float) -> StateSample | None:
+        """Block until a state newer than ``mark`` in both parts exists; None on timeout."""
+        deadline = self._clock() + timeout_s
+        with self._cond:
+            while True:
+                s = self._snapshot_locked()
+                if s is not None and s.is_newer_than(mark):
+                    return s
+                left = deadline - self._clock()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+
+
+def with_ages(sample: StateSample, now_s: float) -> StateSample:
+    """The same sample with ages recomputed at ``now_s`` (monotonic)."""
+    st = sample.state
+    att_t = st.time_s - 0.0  # time_s is the newest part; keep the stored gap between the parts
+    gap = st.attitude_age_s - st.position_age_s
+    newest_age = now_s - att_t
+    att_age = newest_age + max(gap, 0.0)
+    pos_age = newest_age + max(-gap, 0.0)
+    return replace(sample, state=replace(st, attitude_age_s=att_age, position_age_s=pos_age))

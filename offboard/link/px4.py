@@ -1,0 +1,92 @@
+"""PX4's flight modes and MAVLink command results as numbers on the wire (REFERENCE.md).
+
+Pure data and small pure functions: encoding a mode for MAV_CMD_DO_SET_MODE, decoding HEARTBEAT
+custom_mode, and naming a COMMAND_ACK result with a hint of what to check.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# HEARTBEAT base_mode flags.
+MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MODE_FLAG_SAFETY_ARMED = 128
+
+# PX4 main modes (custom_mode bits 16..23) and AUTO sub modes (bits 24..31).
+MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = (
+    1, 2, 3, 4, 5, 6, 7)
+SUB_TAKEOFF, SUB_LOITER, SUB_MISSION, SUB_RTL, SUB_LAND = 2, 3, 4, 5, 6
+
+MAIN_NAMES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+              7: "STABILIZED"}
+AUTO_NAMES = {2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
+
+# MAV_CMD numbers used here.
+CMD_DO_SET_MODE = 176
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_NAV_LAND = 21
+CMD_SET_MESSAGE_INTERVAL = 511
+FORCE_ARM_MAGIC = 21196
+
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+
+ACK_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
+             4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
+ACK_ACCEPTED, ACK_TEMPORARILY_REJECTED, ACK_IN_PROGRESS = 0, 1, 5
+
+
+@dataclass(frozen=True)
+class Px4Mode:
+    """A PX4 flight mode as main mode and sub mode (sub is 0 outside AUTO)."""
+
+    main: int
+    sub: int = 0
+
+    @property
+    def custom_mode(self) -> int:
+        return (self.main << 16) | (self.sub << 24)
+
+    @property
+    def name(self) -> str:
+        main = MAIN_NAMES.get(self.main, f"main{self.main}")
+        if self.main == MAIN_AUTO:
+            return f"AUTO.{AUTO_NAMES.get(self.sub, f'sub{self.sub}')}"
+        return main
+
+    @classmethod
+    def from_custom_mode(cls, custom_mode: int) -> "Px4Mode":
+        main = (custom_mode >> 16) & 0xFF
+        sub = (custom_mode >> 24) & 0xFF
+        return cls(main, sub if main == MAIN_AUTO else 0)
+
+
+OFFBOARD = Px4Mode(MAIN_OFFBOARD)
+HOLD = Px4Mode(MAIN_AUTO, SUB_LOITER)
+LAND = Px4Mode(MAIN_AUTO, SUB_LAND)
+RTL = Px4Mode(MAIN_AUTO, SUB_RTL)
+
+
+def ack_name(result: int | None) -> str:
+    if result is None:
+        return "no COMMAND_ACK"
+    return ACK_NAMES.get(result, f"result {result}")
+
+
+def refusal_hint(command: int, result: int | None) -> str:
+    """What a user should check when the vehicle refuses ``command`` with ``result``."""
+    if result is None:
+        return ("the vehicle did not answer: check that it is the right system/component, that "
+                "the link carries traffic both ways (udpin vs udpout) and that no other program "
+                "holds the port")
+    if command == CMD_COMPONENT_ARM_DISARM:
+        if result == ACK_TEMPORARILY_REJECTED:
+            return ("arming is temporarily rejected: the estimator may still be settling (PX4 needs "
+                    "about 3 s after boot) or offboard setpoints are not streaming yet")
+        return "arming refused: check pre-arm checks (health, calibration, safety switch) on the vehicle"
+    if command == CMD_DO_SET_MODE:
+        return ("mode change refused: OFFBOARD needs setpoints streaming faster than 2 Hz and a "
+                "valid local position estimate")
+    if command == CMD_SET_MESSAGE_INTERVAL:
+        return "stream rate request refused: the vehicle may not support that message"
+    return "check the vehicle's console or ground station for the reason"

@@ -1,0 +1,77 @@
+"""Typed values that flow through the loop: the vehicle state estimate in, the setpoint out.
+
+wire -> :class:`VehicleState` -> controller -> :class:`Setpoint` -> wire.
+Units are in the names; frames are NED (world) and FRD (body), quaternions (w, x, y, z)
+body -> world.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .frames import quat_to_euler
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """One state estimate assembled from the vehicle's messages.
+
+    ``time_s`` is the local monotonic time the newest part arrived; ``*_age_s`` fields are filled
+    by the link at the moment the controller reads the state.
+    """
+
+    time_s: float
+    position_ned_m: np.ndarray          # (3,) north, east, down
+    velocity_ned_m_s: np.ndarray        # (3,) world frame
+    attitude_quat: np.ndarray           # (4,) w, x, y, z, body FRD -> world NED
+    rates_frd_rad_s: np.ndarray         # (3,) p, q, r
+    attitude_age_s: float = 0.0
+    position_age_s: float = 0.0
+
+    @property
+    def euler_rad(self) -> tuple[float, float, float]:
+        """(roll phi, pitch theta, yaw psi), 3-2-1."""
+        return quat_to_euler(self.attitude_quat)
+
+    @property
+    def age_s(self) -> float:
+        """Age of the oldest part of the estimate."""
+        return max(self.attitude_age_s, self.position_age_s)
+
+    def as_vector(self) -> np.ndarray:
+        """The 12-state z = [x y z, phi theta psi, vx vy vz, p q r] of offboard.model."""
+        phi, theta, psi = self.euler_rad
+        return np.concatenate([self.position_ned_m, (phi, theta, psi), self.velocity_ned_m_s,
+                               self.rates_frd_rad_s])
+
+
+@dataclass(frozen=True)
+class ThrustTorqueSetpoint:
+    """SET_ACTUATOR_CONTROL_TARGET group 0: thrust in [0, 1], torques in [-1, 1] (REFERENCE.md)."""
+
+    thrust: float
+    roll: float
+    pitch: float
+    yaw: float
+
+
+@dataclass(frozen=True)
+class RatesSetpoint:
+    """SET_ATTITUDE_TARGET body rates + thrust (type_mask 128)."""
+
+    thrust: float
+    roll_rate_rad_s: float
+    pitch_rate_rad_s: float
+    yaw_rate_rad_s: float
+
+
+@dataclass(frozen=True)
+class AttitudeSetpoint:
+    """SET_ATTITUDE_TARGET attitude + thrust (type_mask 7)."""
+
+    thrust: float
+    attitude_quat: np.ndarray           # (4,) w, x, y, z
+
+
+Setpoint = ThrustTorqueSetpoint | RatesSetpoint | AttitudeSetpoint
