@@ -385,7 +385,7 @@ def design_lqr(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str = "lqr"
         K, _, _ = control.dlqr(A, B, Q, R)
     else:
         K, _, _ = control.lqr(A, B, Q, R)
-    K = np.asarray(K)
+    K = _clean(K)
     loops = _loops(kind, states, inputs, A, B, K, dt_s)
     return _finish(kind, states, inputs, vehicle, ccfg, A, B, K, dt_s, loops, spec, A_c, B_c)
 
@@ -399,9 +399,17 @@ def design_reduced(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str) ->
         A, B = attitude_model(vehicle)
         states, inputs = ATTITUDE_STATES, ATTITUDE_INPUTS
     Q, R, spec = _lqr_weights(states, inputs, vehicle, ccfg)
-    K = np.asarray(control.lqr(A, B, Q, R)[0])
+    K = _clean(control.lqr(A, B, Q, R)[0])
     loops = _loops(kind, states, inputs, A, B, K, None)
     return _finish(kind, states, inputs, vehicle, ccfg, A, B, K, None, loops, spec, A, B)
+
+
+def _clean(K: np.ndarray) -> np.ndarray:
+    """Zero the round-off a Riccati solver leaves where the hover model is decoupled (~1e-15 of the
+    largest gain), so the blocks of K read as seed 001's blocks."""
+    K = np.array(K, dtype=float)
+    K[np.abs(K) < 1e-10 * np.max(np.abs(K))] = 0.0
+    return K
 
 
 def _finish(kind, states, inputs, vehicle, ccfg, A, B, K, dt_s, loops, spec, A_c, B_c) -> Design:
@@ -452,7 +460,7 @@ def gains_table(d: Design, raw_vehicle: Mapping[str, Any]) -> dict[str, Any]:
         "input_order": list(d.input_order),
         "u_trim": [float(x) for x in d.u_trim],
         "K": [[float(x) for x in row] for row in d.K],
-        "designed_from": json.dumps(d.spec, sort_keys=True, default=_jsonable),
+        "designed_from": json.loads(json.dumps(d.spec, sort_keys=True, default=_jsonable)),
     }
 
 
@@ -490,7 +498,7 @@ def load_or_design(cfg: Config, kind: str | None = None) -> Design:
     return Design(kind=fresh.kind, state_order=fresh.state_order, input_order=fresh.input_order, K=K,
                   u_trim=fresh.u_trim, rate_hz=fresh.rate_hz, dt_s=fresh.dt_s, A=fresh.A, B=fresh.B,
                   poles=poles[order], controllability=fresh.controllability, loops=loops,
-                  spec=json.loads(g.get("designed_from", "{}")),
+                  spec=dict(g.get("designed_from", {})),
                   warnings=tuple(_warnings(loops, fresh.rate_hz, fresh.controllability)), from_gains=True)
 
 

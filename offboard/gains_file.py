@@ -37,6 +37,13 @@ def atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
+def _inline(d: dict) -> tomlkit.items.InlineTable:
+    t = tomlkit.inline_table()
+    for k, v in d.items():
+        t[k] = _inline(v) if isinstance(v, dict) else v
+    return t
+
+
 def write_gains(config: Config, d: Design) -> None:
     """Replace the file's [gains] table with ``d``'s gains; every other line stays as it was."""
     doc = tomlkit.parse(config.path.read_text(encoding="utf-8"))
@@ -49,6 +56,8 @@ def write_gains(config: Config, d: Design) -> None:
             for row in value:
                 rows.append(row)
             table[key] = rows
+        elif isinstance(value, dict):
+            table[key] = _inline(value)
         else:
             table[key] = value
     doc["gains"] = table

@@ -175,7 +175,7 @@ class _PhaseCurve:
 
 class Circle(_PhaseCurve):
     """A horizontal circle of ``radius_m`` about ``center_ned_m`` (its down is the altitude),
-    counter-clockwise seen from above... in NED, i.e. north -> east, for ``laps`` turns.
+    flown north -> east (clockwise seen from above) for ``laps`` turns.
 
     Give the cruise ``speed_m_s`` or the ``period_s`` of one lap. The vehicle starts at phase
     ``start_phase_rad`` (0 = north of the center) and ramps in and out over ``ramp_s``.

@@ -30,7 +30,7 @@ def plot_design(d: Design, path: str, title: str = "") -> None:
     ncols = 3
     nrows = math.ceil(len(loops) / ncols)
     fig = plt.figure(figsize=(15, 3.2 * nrows + 3.6))
-    gs = fig.add_gridspec(nrows + 1, ncols + 1, height_ratios=[1.0] * nrows + [1.1])
+    gs = fig.add_gridspec(nrows + 1, ncols, height_ratios=[1.0] * nrows + [1.1])
     for i, loop in enumerate(loops):
         ax = fig.add_subplot(gs[i // ncols, i % ncols])
         settle = loop.settling_s if math.isfinite(loop.settling_s) else 5.0

@@ -1,0 +1,159 @@
+"""The MAVLink link to the vehicle: what both backends (pymavlink, MAVSDK) offer the flight code.
+
+A link connects and waits for the vehicle's HEARTBEAT, asks for the state streams, assembles a
+:class:`~offboard.state.VehicleState` with the age of each part, sends setpoints and commands
+(each command waits for its COMMAND_ACK), sends our own HEARTBEAT at 1 Hz as an onboard
+controller (type 18, autopilot 8, component 191), and counts what it did. Every frame sent and
+received is handed to ``on_frame(raw_bytes, t_wall_s)`` (the flight log's tlog writer).
+
+Backends: :mod:`offboard.link.pymavlink_link` (default) and :mod:`offboard.link.mavsdk_link`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+from ..state import Setpoint
+from .assembler import StateSample
+from .px4 import Px4Mode, ack_name, refusal_hint
+
+BACKENDS = ("pymavlink", "mavsdk")
+FrameSink = Callable[[bytes, float], None]
+
+
+class LinkError(RuntimeError):
+    """The link cannot do what was asked; the message says what to check."""
+
+
+class NoHeartbeatError(LinkError):
+    pass
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    """The outcome of one command: the ACK result (None when none came) after ``attempts`` tries."""
+
+    command: int
+    result: int | None
+    attempts: int
+    what: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.result == 0
+
+    def describe(self) -> str:
+        name = self.what or f"command {self.command}"
+        if self.ok:
+            return f"{name}: accepted"
+        return (f"{name}: {ack_name(self.result)} after {self.attempts} attempt(s); "
+                f"{refusal_hint(self.command, self.result)}")
+
+
+@dataclass(frozen=True)
+class VehicleStatus:
+    """What the vehicle's last HEARTBEAT (and EXTENDED_SYS_STATE) said."""
+
+    system_id: int
+    component_id: int
+    mode: Px4Mode
+    armed: bool
+    system_status: int
+    heartbeat_age_s: float
+    landed_state: int | None = None      # MAV_LANDED_STATE: 1 on ground, 2 in air, 4 landing
+    last_text: str = ""                  # newest STATUSTEXT, for error messages
+
+
+@dataclass
+class LinkCounters:
+    """Counters a link keeps (``--json`` prints them)."""
+
+    rx_messages: int = 0
+    rx_bad: int = 0                  # garbage or undecodable frames, dropped
+    rx_rejected: int = 0             # decodable but NaN/inf fields, dropped
+    tx_messages: int = 0
+    setpoints_sent: int = 0
+    heartbeats_sent: int = 0
+    commands_sent: int = 0
+    acks_received: int = 0
+    backend_resends_suppressed: int = 0   # MAVSDK's own 20 Hz re-sends we kept off the wire
+    by_type: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["by_type"] = dict(sorted(self.by_type.items()))
+        return d
+
+
+@dataclass(frozen=True)
+class StreamResult:
+    message: str
+    rate_hz: float
+    result: CommandResult
+
+
+class Link(Protocol):
+    """The interface :mod:`offboard.flight` uses; both backends implement it."""
+
+    counters: LinkCounters
+    name: str
+
+    def connect(self, timeout_s: float) -> VehicleStatus:
+        """Open the connection, start our heartbeat, wait for the vehicle's HEARTBEAT.
+        Raises :class:`NoHeartbeatError` with a message saying what to check."""
+
+    def request_streams(self, rate_hz: float) -> list[StreamResult]:
+        """Ask for attitude and local position at ``rate_hz`` (and landed state slowly)."""
+
+    def latest(self) -> StateSample | None:
+        """The newest complete state, ages as of now."""
+
+    def wait_fresh(self, mark: tuple[int, int] | None, timeout_s: float) -> StateSample | None:
+        """Block until a state newer than ``mark`` exists (both parts updated); None on timeout."""
+
+    def status(self) -> VehicleStatus | None:
+        """The vehicle's last HEARTBEAT, None before the first."""
+
+    def send_setpoint(self, sp: Setpoint, time_boot_ms: int) -> None:
+        """Encode and send one setpoint (raises NotFiniteSetpoint on NaN)."""
+
+    def stop_setpoints(self) -> None:
+        """No setpoint leaves this process from now on (until the next send_setpoint)."""
+
+    def set_mode(self, mode: Px4Mode, retries: int = 3) -> CommandResult: ...
+
+    def arm(self, arm: bool, force: bool = False, retries: int = 3) -> CommandResult: ...
+
+    def land(self) -> CommandResult:
+        """Ask the vehicle to land by itself (AUTO.LAND)."""
+
+    def hold(self) -> CommandResult:
+        """Ask the vehicle to hold position by itself (AUTO.LOITER)."""
+
+    def close(self) -> None: ...
+
+
+def normalize_url(url: str) -> str:
+    """Accept MAVSDK-style ``udpin://host:port`` as well as pymavlink's ``udpin:host:port``."""
+    for scheme in ("udpin", "udpout", "udp", "tcpin", "tcp", "serial"):
+        prefix = f"{scheme}://"
+        if url.startswith(prefix):
+            rest = url[len(prefix):]
+            return rest if scheme == "serial" else f"{scheme}:{rest}"
+    return url
+
+
+def open_link(backend: str, url: str, on_frame: FrameSink | None = None, **kwargs) -> Link:
+    """A link of the named backend (``pymavlink`` or ``mavsdk``); not yet connected."""
+    if backend == "pymavlink":
+        from .pymavlink_link import PymavlinkLink
+        return PymavlinkLink(url, on_frame=on_frame, **kwargs)
+    if backend == "mavsdk":
+        from .mavsdk_link import MavsdkLink
+        return MavsdkLink(url, on_frame=on_frame, **kwargs)
+    raise ValueError(f"unknown link backend {backend!r} (known: {', '.join(BACKENDS)})")
+
+
+__all__ = ["BACKENDS", "CommandResult", "FrameSink", "Link", "LinkCounters", "LinkError",
+           "NoHeartbeatError", "StateSample", "StreamResult", "VehicleStatus", "normalize_url",
+           "open_link"]
