@@ -1,0 +1,374 @@
+"""The controller core: state + reference -> one setpoint, the same law for every output mode.
+
+Per step (``Controller.step``):
+
+1. e = state - reference in the design's state order. Horizontal position and velocity errors
+   (and the reference acceleration) are rotated into the heading frame of the *current* yaw, and
+   the yaw error is wrapped to (-pi, pi], so the hover linearization holds at any heading: the
+   design's x/y are heading-frame forward/right.
+2. Feedforward from the reference acceleration: ``a_ref - g e3 = -T/m b3`` gives the thrust
+   ``T_ff`` and the tilt (phi_ref, theta_ref) the reference needs (and, for the rates design, the
+   body rates of the reference yaw rate). The attitude errors are taken against that tilt.
+3. u = u_trim + u_ff - K e (``u_trim + u_ff`` is the feedforward command).
+4. Limits (``ControllerConfig``): collective within [min, max]_thrust_frac of 4 u_max, body
+   rates within max_rate_dps, commanded tilt within max_tilt_deg; in thrust-torque mode the
+   wrench goes through :class:`offboard.model.Mixer` (roll/pitch first, then collective, then
+   yaw) and the wrench actually achievable is what is sent.
+5. Encoding to the wire setpoint of the mode, normalized per REFERENCE.md.
+
+Integral states (lqi) are the running integrals of (measured - reference) for x, y, z (world
+frame, rotated into the heading frame when used) and psi; they stop while the command saturates
+(conditional integration) and are clamped.
+
+Errors: a non-finite state or reference raises :class:`ControllerError` before anything is
+computed, so the caller can stop commanding and fail safe; ``step`` never returns NaN.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import ControllerConfig, VehicleParams
+from .frames import euler_to_quat, quat_to_euler
+from .model import Mixer, allocation_matrix, max_collective_n, max_torques
+from .state import AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint, VehicleState
+from .trajectory import Reference
+
+MODES = ("thrust-torque", "rates", "attitude")
+DESIGN_FOR_MODE = {"thrust-torque": ("poles", "lqr", "dlqr", "lqi"), "rates": ("rates",),
+                   "attitude": ("attitude",)}
+
+# Every quantity an error vector can hold, in this order; a design picks its states from it.
+ERROR_NAMES = ("x", "y", "z", "phi", "theta", "psi", "vx", "vy", "vz", "p", "q", "r",
+               "int_x", "int_y", "int_z", "int_psi")
+UNITS = {"x": "m", "y": "m", "z": "m", "phi": "rad", "theta": "rad", "psi": "rad",
+         "vx": "m_s", "vy": "m_s", "vz": "m_s", "p": "rad_s", "q": "rad_s", "r": "rad_s",
+         "int_x": "m_s", "int_y": "m_s", "int_z": "m_s", "int_psi": "rad_s",
+         "T": "n", "Mx": "n_m", "My": "n_m", "Mz": "n_m"}
+# Wire fields of each mode's setpoint, in the order StepInfo.setpoint holds them.
+SETPOINT_FIELDS = {
+    "thrust-torque": ("thrust", "roll", "pitch", "yaw"),
+    "rates": ("thrust", "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s"),
+    "attitude": ("thrust", "qw", "qx", "qy", "qz"),
+}
+# Share of max tilt the position error alone may ask for at rest; velocity and feedforward need
+# the rest.
+POSITION_TILT_SHARE = 0.7
+# Integrators are clamped where they alone would ask for this share of the limits.
+INTEGRAL_TILT_SHARE = 0.5
+INTEGRAL_THRUST_SHARE = 0.3         # of m g
+INTEGRAL_YAW_RAD = 0.5              # equivalent yaw error
+# Relative difference at which a limited command counts as saturated.
+SAT_TOL = 1e-9
+
+
+class ControllerError(RuntimeError):
+    """The controller cannot compute a command (non-finite state, reference or result)."""
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What one step computed, for the log and the failsafes (SI units, fresh arrays each step).
+
+    ``error``: e in ``error_names`` order (the design's state order; x/y and vx/vy in the
+    heading frame). ``command``: the limited command in ``command_names`` order (N, N m, rad/s,
+    rad), what the setpoint encodes. ``command_unlimited``: u before limits. ``setpoint``: the
+    wire values of the setpoint (``SETPOINT_FIELDS[mode]``).
+    """
+
+    error: np.ndarray
+    command: np.ndarray
+    command_unlimited: np.ndarray
+    setpoint: tuple[float, ...]
+    thrust_ff_n: float
+    phi_ref_rad: float
+    theta_ref_rad: float
+    thrust_saturated: bool          # collective clipped (limits or mixer)
+    attitude_saturated: bool        # torques (mixer), rates or tilt clipped
+    error_clamped: bool             # horizontal position error limited to keep the tilt sane
+    integrating: bool               # integral states advanced this step (lqi only)
+    integral: tuple[float, float, float, float]   # world-frame integrals x, y, z (m s), psi (rad s)
+    error_names: tuple[str, ...]
+    command_names: tuple[str, ...]
+
+    @property
+    def saturated(self) -> bool:
+        return self.thrust_saturated or self.attitude_saturated
+
+
+class Controller:
+    """State feedback ``u = u_trim + u_ff - K e`` for one design and one output mode.
+
+    ``design`` is an :class:`offboard.design.Design` (kind, state_order, input_order, K, u_trim).
+    ``mode`` is one of :data:`MODES`; the design kind must fit it (:data:`DESIGN_FOR_MODE`).
+    ``feedforward=False`` drops the trajectory feedforward (thrust and tilt from the reference
+    acceleration, rates from the yaw rate): the law then acts on the error alone.
+    Everything is precomputed here; :meth:`step` does arithmetic only.
+    """
+
+    def __init__(self, design, vehicle: VehicleParams, ccfg: ControllerConfig, mode: str,
+                 feedforward: bool = True):
+        if mode not in MODES:
+            raise ValueError(f"unknown mode {mode!r} (one of {', '.join(MODES)})")
+        if design.kind not in DESIGN_FOR_MODE[mode]:
+            fits = [m for m, kinds in DESIGN_FOR_MODE.items() if design.kind in kinds]
+            raise ValueError(f"design {design.kind!r} does not fit mode {mode!r}: mode {mode!r} takes "
+                             f"design {' or '.join(DESIGN_FOR_MODE[mode])}; design {design.kind!r} "
+                             f"flies mode {fits[0] if fits else '?'}")
+        states, inputs = tuple(design.state_order), tuple(design.input_order)
+        K = np.array(design.K, dtype=float)
+        unknown = [s for s in states if s not in ERROR_NAMES]
+        if unknown or K.shape != (len(inputs), len(states)) or not np.all(np.isfinite(K)):
+            raise ValueError(f"design {design.kind!r}: K must be a finite {len(inputs)} x {len(states)} "
+                             f"matrix over known states, got shape {K.shape}, unknown {unknown}")
+        self.design = design
+        self.vehicle = vehicle
+        self.ccfg = ccfg
+        self.mode = mode
+        self.feedforward = bool(feedforward)
+        self.error_names = states
+        self.command_names = inputs
+        self.setpoint_fields = SETPOINT_FIELDS[mode]
+        self.K = K
+        self.u_trim = np.array(design.u_trim, dtype=float)
+        self.has_integral = "int_x" in states
+
+        self.m = vehicle.mass_kg
+        self.g = vehicle.gravity_m_s2
+        self.max_collective_n = max_collective_n(vehicle)
+        self.t_min_n = ccfg.min_thrust_frac * self.max_collective_n
+        self.t_max_n = ccfg.max_thrust_frac * self.max_collective_n
+        self.max_tilt_rad = math.radians(ccfg.max_tilt_deg)
+        self.max_rate_rad_s = math.radians(ccfg.max_rate_dps)
+        self.max_torques_n_m = max_torques(vehicle)
+        self.mixer = Mixer.for_vehicle(vehicle)
+        self.G = allocation_matrix(vehicle)
+
+        self._idx = np.array([ERROR_NAMES.index(s) for s in states], dtype=np.intp)
+        self._full = np.zeros(len(ERROR_NAMES))
+        self._e = np.zeros(len(states))
+        self._Ke = np.zeros(len(inputs))
+        self._integral = np.zeros(4)
+        self._u_rpt = np.zeros(self.G.shape[1])
+        self.max_position_error_m = self._position_error_limits()
+        self.max_integral = self._integral_limits()
+
+    # --- precomputation -------------------------------------------------------------------------
+
+    def _tilt_per_unit(self, state: str, tilt_state: str) -> float:
+        """Steady tilt (rad) the law asks for per unit of ``state`` error, all else at rest."""
+        K, s = self.K, self.error_names
+        if state not in s:
+            return 0.0
+        j = s.index(state)
+        if self.mode == "attitude":
+            row = self.command_names.index(tilt_state)
+            return abs(K[row, j])
+        # The torque (or rate) loop settles where its input is zero: the tilt error balances the
+        # position error through the gains of the input that drives that tilt.
+        a = s.index(tilt_state)
+        row = int(np.argmax(np.abs(K[:, a])))
+        return abs(K[row, j] / K[row, a]) if K[row, a] != 0 else 0.0
+
+    def _position_error_limits(self) -> tuple[float, float]:
+        out = []
+        for pos, tilt in (("x", "theta"), ("y", "phi")):
+            k = self._tilt_per_unit(pos, tilt)
+            out.append(POSITION_TILT_SHARE * self.max_tilt_rad / k if k > 0 else math.inf)
+        return out[0], out[1]
+
+    def _integral_limits(self) -> np.ndarray:
+        lim = np.full(4, math.inf)
+        if not self.has_integral:
+            return lim
+        for i, (name, tilt) in enumerate((("int_x", "theta"), ("int_y", "phi"))):
+            k = self._tilt_per_unit(name, tilt)
+            if k > 0:
+                lim[i] = INTEGRAL_TILT_SHARE * self.max_tilt_rad / k
+        kz = abs(self.K[self.command_names.index("T"), self.error_names.index("int_z")])
+        if kz > 0:
+            lim[2] = INTEGRAL_THRUST_SHARE * self.m * self.g / kz
+        k = self._tilt_per_unit("int_psi", "psi")
+        if k > 0:
+            lim[3] = INTEGRAL_YAW_RAD / k
+        return lim
+
+    def reset(self) -> None:
+        """Clear the integrators (call when the vehicle leaves the ground or the law takes over)."""
+        self._integral[:] = 0.0
+
+    @property
+    def integral(self) -> np.ndarray:
+        """World-frame integrals of (measured - reference): x, y, z (m s), psi (rad s); a copy."""
+        return self._integral.copy()
+
+    # --- the step ----------------------------------------------------------------------------
+
+    def step(self, state: VehicleState, ref: Reference, dt_s: float) -> tuple[Setpoint, StepInfo]:
+        """One control step: the setpoint for ``state`` against ``ref``; ``dt_s`` (s) advances the
+        integrators. Raises :class:`ControllerError` on a non-finite input."""
+        pos, vel, q, w = state.position_ned_m, state.velocity_ned_m_s, state.attitude_quat, state.rates_frd_rad_s
+        pr, vr, ar = ref.position_ned_m, ref.velocity_ned_m_s, ref.accel_ned_m_s2
+        x, y, z = float(pos[0]), float(pos[1]), float(pos[2])
+        vx, vy, vz = float(vel[0]), float(vel[1]), float(vel[2])
+        qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+        p, qq, r = float(w[0]), float(w[1]), float(w[2])
+        yaw_ref, yaw_rate_ref = float(ref.yaw_rad), float(ref.yaw_rate_rad_s)
+        if not math.isfinite(x + y + z + vx + vy + vz + qw + qx + qy + qz + p + qq + r):
+            raise ControllerError(f"non-finite state: position {list(pos)}, velocity {list(vel)}, "
+                                  f"quaternion {list(q)}, rates {list(w)}")
+        if not math.isfinite(float(pr[0] + pr[1] + pr[2] + vr[0] + vr[1] + vr[2] + ar[0] + ar[1] + ar[2])
+                             + yaw_ref + yaw_rate_ref):
+            raise ControllerError(f"non-finite reference: {ref}")
+        if not (math.isfinite(dt_s) and dt_s >= 0.0):
+            raise ControllerError(f"dt_s must be finite and >= 0, got {dt_s}")
+        if qw * qw + qx * qx + qy * qy + qz * qz < 0.25:
+            raise ControllerError(f"attitude quaternion far from unit norm: {list(q)}")
+        phi, theta, psi = quat_to_euler((qw, qx, qy, qz))
+        c, s = math.cos(psi), math.sin(psi)
+
+        # World -> heading frame of the current yaw: (forward, right) = Rz(psi)^T (north, east).
+        dxn, dyn = x - float(pr[0]), y - float(pr[1])
+        ex, ey, ez = c * dxn + s * dyn, -s * dxn + c * dyn, z - float(pr[2])
+        dvn, dve = vx - float(vr[0]), vy - float(vr[1])
+        evx, evy, evz = c * dvn + s * dve, -s * dvn + c * dve, vz - float(vr[2])
+        e_psi = math.atan2(math.sin(psi - yaw_ref), math.cos(psi - yaw_ref))
+
+        clamped = False
+        ex_max, ey_max = self.max_position_error_m
+        if abs(ex) > ex_max:
+            ex, clamped = math.copysign(ex_max, ex), True
+        if abs(ey) > ey_max:
+            ey, clamped = math.copysign(ey_max, ey), True
+
+        # Feedforward: the thrust vector T b3 = m (g e3 - a_ref), seen in the heading frame.
+        if self.feedforward:
+            an, ae, ad = float(ar[0]), float(ar[1]), float(ar[2])
+            af, ar_ = c * an + s * ae, -s * an + c * ae
+            vzf = self.g - ad
+            t_ff = self.m * math.sqrt(af * af + ar_ * ar_ + vzf * vzf)
+            theta_ref = math.atan2(-af, vzf)
+            phi_ref = math.atan2(ar_, math.hypot(af, vzf))
+            lim = self.max_tilt_rad
+            theta_ref = min(max(theta_ref, -lim), lim)
+            phi_ref = min(max(phi_ref, -lim), lim)
+            # Body rates of the reference attitude turning at the reference yaw rate (T of seed 000).
+            ct = math.cos(theta_ref)
+            p_ref = -math.sin(theta_ref) * yaw_rate_ref
+            q_ref = math.sin(phi_ref) * ct * yaw_rate_ref
+            r_ref = math.cos(phi_ref) * ct * yaw_rate_ref
+        else:
+            t_ff, phi_ref, theta_ref = self.m * self.g, 0.0, 0.0
+            p_ref, q_ref, r_ref = 0.0, 0.0, yaw_rate_ref
+
+        f = self._full
+        f[0], f[1], f[2] = ex, ey, ez
+        f[3], f[4], f[5] = phi - phi_ref, theta - theta_ref, e_psi
+        f[6], f[7], f[8] = evx, evy, evz
+        f[9], f[10], f[11] = p - p_ref, qq - q_ref, r - r_ref
+        if self.has_integral:
+            I = self._integral
+            f[12], f[13] = c * I[0] + s * I[1], -s * I[0] + c * I[1]
+            f[14], f[15] = I[2], I[3]
+        e = self._e
+        np.take(f, self._idx, out=e)
+        np.dot(self.K, e, out=self._Ke)
+        u = -self._Ke
+        u[0] += t_ff
+        if self.mode == "rates" and self.feedforward:
+            u[1] += p_ref
+            u[2] += q_ref
+            u[3] += r_ref
+        elif self.mode == "attitude":
+            u[1] += phi_ref
+            u[2] += theta_ref
+        if not np.isfinite(u).all():
+            raise ControllerError(f"non-finite command {u.tolist()} from error {e.tolist()}")
+
+        command, setpoint, values, thrust_sat, att_sat = self._limit_and_encode(u, psi, yaw_ref)
+
+        integrating = False
+        if self.has_integral and not (thrust_sat or att_sat) and dt_s > 0.0:
+            I = self._integral
+            I[0] += dxn * dt_s
+            I[1] += dyn * dt_s
+            I[2] += ez * dt_s
+            I[3] += e_psi * dt_s
+            np.clip(I, -self.max_integral, self.max_integral, out=I)
+            integrating = True
+
+        info = StepInfo(error=e.copy(), command=command, command_unlimited=u, setpoint=values,
+                        thrust_ff_n=t_ff, phi_ref_rad=phi_ref, theta_ref_rad=theta_ref,
+                        thrust_saturated=thrust_sat, attitude_saturated=att_sat, error_clamped=clamped,
+                        integrating=integrating, integral=tuple(self._integral.tolist()),
+                        error_names=self.error_names, command_names=self.command_names)
+        return setpoint, info
+
+    def _mix(self, wrench: np.ndarray) -> np.ndarray:
+        """Rotor thrusts (N) for the wrench: Mixer.mix, short-cut when it would return the plain
+        pseudo-inverse (roll/pitch/collective and then yaw all fit), which is the common case and
+        ten times cheaper than the saturating search."""
+        P = self.mixer.G_pinv
+        np.dot(P[:, :3], wrench[:3], out=self._u_rpt)
+        u = self._u_rpt + P[:, 3] * wrench[3]
+        umax = self.mixer.u_max
+        if (self._u_rpt.min() >= 0.0 and self._u_rpt.max() <= umax and u.min() >= 0.0 and u.max() <= umax):
+            return u
+        return self.mixer.mix(wrench)
+
+    def _limit_and_encode(self, u: np.ndarray, psi: float, yaw_ref: float):
+        t_req = float(u[0])
+        t = min(max(t_req, self.t_min_n), self.t_max_n)
+        thrust_sat = t != t_req
+        if self.mode == "thrust-torque":
+            wrench = u.copy()
+            wrench[0] = t
+            rotors = self._mix(wrench)
+            achieved = self.G @ rotors
+            tol = SAT_TOL * max(1.0, self.max_collective_n)
+            thrust_sat = thrust_sat or abs(achieved[0] - t) > tol
+            att_sat = bool(np.any(np.abs(achieved[1:] - wrench[1:]) > SAT_TOL * self.max_torques_n_m + 1e-15))
+            norm = achieved[1:] / self.max_torques_n_m
+            thrust = float(achieved[0]) / self.max_collective_n
+            sp = ThrustTorqueSetpoint(thrust, float(norm[0]), float(norm[1]), float(norm[2]))
+            return achieved, sp, (thrust, float(norm[0]), float(norm[1]), float(norm[2])), thrust_sat, att_sat
+        if self.mode == "rates":
+            lim = self.max_rate_rad_s
+            cmd = np.empty(4)
+            cmd[0] = t
+            np.clip(u[1:], -lim, lim, out=cmd[1:])
+            att_sat = bool(np.any(cmd[1:] != u[1:]))
+            thrust = t / self.max_collective_n
+            sp = RatesSetpoint(thrust, float(cmd[1]), float(cmd[2]), float(cmd[3]))
+            return cmd, sp, (thrust, float(cmd[1]), float(cmd[2]), float(cmd[3])), thrust_sat, att_sat
+        # attitude: the tilt is commanded about the current heading; re-express it for the yaw
+        # the setpoint carries (the reference's), so the thrust points where the law wants.
+        lim = self.max_tilt_rad
+        phi = min(max(float(u[1]), -lim), lim)
+        theta = min(max(float(u[2]), -lim), lim)
+        att_sat = phi != u[1] or theta != u[2]
+        phi_sp, theta_sp = retilt(phi, theta, psi - yaw_ref)
+        quat = euler_to_quat(phi_sp, theta_sp, yaw_ref)
+        thrust = t / self.max_collective_n
+        sp = AttitudeSetpoint(thrust, quat)
+        cmd = np.array([t, phi, theta])
+        return cmd, sp, (thrust, float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])), thrust_sat, att_sat
+
+
+def retilt(phi: float, theta: float, dpsi: float) -> tuple[float, float]:
+    """Roll and pitch (rad) that point body z the same way seen from another heading frame:
+    (phi, theta) hold about yaw psi, the result about yaw psi - dpsi."""
+    if dpsi == 0.0:
+        return phi, theta
+    # b3 in the heading frame: (cos phi sin theta, -sin phi, cos phi cos theta).
+    bx, by, bz = math.cos(phi) * math.sin(theta), -math.sin(phi), math.cos(phi) * math.cos(theta)
+    c, s = math.cos(dpsi), math.sin(dpsi)
+    bx, by = c * bx - s * by, s * bx + c * by
+    return math.atan2(-by, math.hypot(bx, bz)), math.atan2(bx, bz)
+
+
+def tilt_rad(phi: float, theta: float) -> float:
+    """Angle between body z and world z (rad) for 3-2-1 roll and pitch."""
+    return math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta))))

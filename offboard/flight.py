@@ -1,0 +1,541 @@
+"""The flight sequence: from the first HEARTBEAT to disarmed on the ground, with its failsafes.
+
+Sequence (each step checks the COMMAND_ACK *and* what the next HEARTBEAT says):
+
+1. connect, wait for the vehicle's HEARTBEAT, request the state streams (ACK checked);
+2. ``prestream``: stream idle setpoints (zero thrust, level) for ``pre_stream_s`` — PX4 refuses
+   OFFBOARD, and arming in it, unless setpoints already flow;
+3. ``arm`` (retried while the vehicle says "temporarily rejected", up to ``arm_timeout_s``);
+4. ``offboard``: DO_SET_MODE OFFBOARD, confirmed by the HEARTBEAT's custom_mode;
+5. ``takeoff``: a smooth climb to the first reference, then ``settle_s`` there;
+6. ``track``: the trajectory, its time on the vehicle's clock (time_boot_ms), so lockstep and
+   ``--speed N`` simulation fly the same path;
+7. ``land``: a smooth descent into the ground, ``touchdown`` (idle thrust), ``disarm``.
+
+Commands run on a worker thread so that the setpoint stream never pauses for an ACK.
+Setpoints are computed and sent only from a fresh state (see offboard.link.assembler): when the
+state stops, the stream stops, and the vehicle's own offboard-loss failsafe takes over.
+
+Failsafes: envelope breach (tilt, speed, altitude band, geofence box), stale state, NaN in the
+computation, lost vehicle heartbeat, the vehicle leaving OFFBOARD: stop commanding, ask the
+vehicle to hold or land (``[flight] failsafe``), record why, return a non-zero
+:class:`ExitReason`. A first Ctrl-C / SIGTERM lands under our control and disarms; a second one
+ends at once (:class:`Interrupt`).
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import enum
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from . import trajectory as traj_mod
+from .controller import Controller, ControllerError, StepInfo
+from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat
+from .link import CommandResult, Link, LinkError, NoHeartbeatError
+from .link.assembler import StateSample
+from .link.encode import NotFiniteSetpoint, idle_setpoint
+from .link.px4 import ACK_TEMPORARILY_REJECTED, OFFBOARD
+from .loop import LoopStats, Pacer
+from .state import AttitudeSetpoint, Setpoint
+from .trajectory import Reference
+
+# Touchdown: below this height above the start point (m) and slower than this (m/s), for this
+# long on the vehicle's clock (s), the vehicle is on the ground.
+TOUCHDOWN_HEIGHT_M = 0.08
+TOUCHDOWN_SPEED_M_S = 0.3
+TOUCHDOWN_HOLD_S = 0.3
+# The landing reference ends this far below the start point (m) so the descent does not stall
+# just above the ground.
+LAND_BELOW_GROUND_M = 0.3
+IDLE_AFTER_TOUCHDOWN_S = 0.5
+CONFIRM_TIMEOUT_S = 3.0        # wall time for a HEARTBEAT to confirm an accepted command
+LANDED_STATE_ON_GROUND = 1
+
+
+class ExitReason(enum.Enum):
+    """Why a flight ended, with the process exit status (0 only for a complete flight)."""
+
+    COMPLETE = (0, "flight complete: landed and disarmed")
+    NO_HEARTBEAT = (3, "no vehicle heartbeat at connect")
+    REFUSED = (4, "the vehicle refused a command")
+    STALE_STATE = (5, "state stopped arriving or got too old")
+    VEHICLE_LOST = (6, "vehicle heartbeat lost")
+    ENVELOPE = (7, "flight envelope breached")
+    NOT_FINITE = (8, "NaN or infinity in the computation")
+    MODE_LOST = (9, "the vehicle left OFFBOARD or disarmed on its own")
+    INTERRUPTED = (130, "interrupted (Ctrl-C / SIGTERM)")
+
+    def __init__(self, code: int, text: str):
+        self.code = code
+        self.text = text
+
+
+class Phase(enum.Enum):
+    PRESTREAM = "prestream"
+    ARM = "arm"
+    OFFBOARD = "offboard"
+    TAKEOFF = "takeoff"
+    TRACK = "track"
+    LAND = "land"
+    TOUCHDOWN = "touchdown"
+    DISARM = "disarm"
+    DONE = "done"
+
+
+AIRBORNE = (Phase.TAKEOFF, Phase.TRACK, Phase.LAND)
+COMMANDING = (Phase.TAKEOFF, Phase.TRACK, Phase.LAND, Phase.TOUCHDOWN, Phase.DISARM)
+
+
+class Interrupt(Exception):
+    """A second Ctrl-C: end at once."""
+
+
+@dataclass
+class FlightResult:
+    """What happened: why it ended, the figures the demo prints, what the link counted."""
+
+    reason: ExitReason
+    detail: str = ""
+    failsafe_action: str = ""
+    phases: list[tuple[str, float]] = field(default_factory=list)   # (phase, vehicle time s)
+    track_rms_m: float = math.nan
+    track_max_m: float = math.nan
+    max_tilt_deg: float = 0.0
+    timing: dict = field(default_factory=dict)
+    counters: dict = field(default_factory=dict)
+    streams: list[str] = field(default_factory=list)
+    in_envelope: bool = True
+
+    @property
+    def exit_code(self) -> int:
+        return self.reason.code
+
+    def as_dict(self) -> dict[str, Any]:
+        def num(x):
+            return None if isinstance(x, float) and not math.isfinite(x) else x
+        return {"reason": self.reason.name, "exit_code": self.exit_code, "why": self.reason.text,
+                "detail": self.detail, "failsafe_action": self.failsafe_action,
+                "phases": [{"phase": p, "vehicle_time_s": t} for p, t in self.phases],
+                "track_rms_position_error_m": num(self.track_rms_m),
+                "track_max_position_error_m": num(self.track_max_m),
+                "max_tilt_deg": self.max_tilt_deg, "in_envelope": self.in_envelope,
+                "timing": self.timing, "counters": self.counters, "streams": self.streams}
+
+
+class _Stop(Exception):
+    """Internal: leave the loop with a reason."""
+
+    def __init__(self, reason: ExitReason, detail: str):
+        super().__init__(detail)
+        self.reason, self.detail = reason, detail
+
+
+def idle_info(controller: Controller, sp: Setpoint) -> StepInfo:
+    """A StepInfo for a step where the law did not run (idle setpoint), for the CSV."""
+    if isinstance(sp, AttitudeSetpoint):
+        wire = (sp.thrust, *[float(x) for x in sp.attitude_quat])
+    else:
+        wire = tuple(float(getattr(sp, f)) for f in _wire_attrs(sp))
+    cmd = np.zeros(len(controller.command_names))
+    cmd[0] = sp.thrust * controller.max_collective_n
+    return StepInfo(error=np.zeros(len(controller.error_names)), command=cmd, command_unlimited=cmd.copy(),
+                    setpoint=wire, thrust_ff_n=0.0, phi_ref_rad=0.0, theta_ref_rad=0.0,
+                    thrust_saturated=False, attitude_saturated=False, error_clamped=False,
+                    integrating=False, integral=tuple(controller.integral.tolist()),
+                    error_names=controller.error_names, command_names=controller.command_names)
+
+
+def _wire_attrs(sp: Setpoint) -> tuple[str, ...]:
+    if hasattr(sp, "roll_rate_rad_s"):
+        return ("thrust", "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")
+    return ("thrust", "roll", "pitch", "yaw")
+
+
+def _hold_ref(position_ned_m: np.ndarray, yaw_rad: float) -> Reference:
+    z = np.zeros(3)
+    return Reference(np.asarray(position_ned_m, dtype=float).copy(), z, z, float(yaw_rad), 0.0)
+
+
+class Flight:
+    """One flight over ``link`` with ``controller``; :meth:`run` returns a :class:`FlightResult`.
+
+    ``log`` is an :class:`offboard.logs.FlightLog` (or None); ``echo`` prints progress lines.
+    """
+
+    def __init__(self, link: Link, controller: Controller, fc: FlightConfig, trajectory: str,
+                 rate_hz: float, sync_state: bool = False, log=None,
+                 trajectory_options: dict | None = None, echo: Callable[[str], None] | None = None):
+        self.link, self.controller, self.fc = link, controller, fc
+        self.mode = controller.mode
+        self.trajectory_spec = trajectory
+        self.trajectory_options = dict(trajectory_options or {})
+        self.rate_hz = float(rate_hz)
+        self.sync_state = sync_state
+        self.log = log
+        self.echo = echo or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.result = FlightResult(ExitReason.COMPLETE)
+        self.stats = LoopStats(period_s=1.0 / self.rate_hz)
+        self._stop_requests = 0
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="commands")
+        self._t_wall0 = time.monotonic()
+
+    # --- signals -----------------------------------------------------------------------------
+
+    def request_stop(self) -> None:
+        """First call: land and disarm. Second: raise :class:`Interrupt` (end at once)."""
+        self._stop_requests += 1
+        if self._stop_requests >= 2:
+            raise Interrupt("second interrupt")
+
+    # --- logging helpers -----------------------------------------------------------------------
+
+    def _t(self) -> float:
+        return time.monotonic() - self._t_wall0
+
+    def _event(self, kind: str, message: str) -> None:
+        if self.log is not None:
+            self.log.record_event(self._t(), kind, message)
+
+    def _say(self, kind: str, message: str) -> None:
+        self.echo(f"offboard: {message}")
+        self._event(kind, message)
+
+    # --- the whole flight --------------------------------------------------------------------------
+
+    def run(self) -> FlightResult:
+        r = self.result
+        try:
+            self._fly()
+        except _Stop as s:
+            r.reason, r.detail = s.reason, s.detail
+        except Interrupt:
+            self.link.stop_setpoints()
+            r.reason, r.detail = ExitReason.INTERRUPTED, ("second interrupt: stopped commanding at once; "
+                                                          "the vehicle's offboard-loss failsafe takes over")
+        finally:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            r.timing = self.stats.summary()
+            r.counters = self.link.counters.as_dict()
+        if r.reason in (ExitReason.STALE_STATE, ExitReason.VEHICLE_LOST, ExitReason.ENVELOPE,
+                        ExitReason.NOT_FINITE, ExitReason.MODE_LOST, ExitReason.REFUSED):
+            r.in_envelope = r.in_envelope and r.reason is not ExitReason.ENVELOPE
+        self._say("exit", f"{r.reason.name} (exit {r.exit_code}): {r.reason.text}"
+                  + (f"; {r.detail}" if r.detail else ""))
+        return r
+
+    def _fly(self) -> None:
+        fc, link, r = self.fc, self.link, self.result
+        try:
+            st = link.connect(fc.connect_timeout_s)
+        except NoHeartbeatError as e:
+            raise _Stop(ExitReason.NO_HEARTBEAT, str(e)) from None
+        except LinkError as e:
+            raise _Stop(ExitReason.NO_HEARTBEAT, str(e)) from None
+        self._say("connect", f"vehicle system {st.system_id} component {st.component_id}, mode "
+                  f"{st.mode.name}, {'armed' if st.armed else 'disarmed'} (link {link.name})")
+        for s in link.request_streams(self.rate_hz):
+            line = f"{s.message} at {s.rate_hz:g} Hz: {s.result.describe()}"
+            r.streams.append(line)
+            if not s.result.ok:
+                self._say("warning", line + " (continuing with what the vehicle sends)")
+        first = link.wait_fresh(None, fc.connect_timeout_s)
+        if first is None:
+            raise _Stop(ExitReason.STALE_STATE,
+                        f"no attitude and local position state within {fc.connect_timeout_s:g} s of connecting "
+                        f"(received {link.counters.rx_messages} messages); check that the vehicle has a local "
+                        "position estimate and sends ATTITUDE_QUATERNION (or ATTITUDE) and LOCAL_POSITION_NED")
+        self._home = Home(first.state.position_ned_m.copy())
+        self._yaw0 = float(first.state.euler_rad[2])
+        try:
+            self._trajectory = traj_mod.load_trajectory(
+                self.trajectory_spec, self._home.position_ned_m, fc.takeoff_altitude_m,
+                yaw_rad=self._yaw0, **self.trajectory_options)
+        except ValueError as e:
+            raise _Stop(ExitReason.REFUSED, f"bad trajectory {self.trajectory_spec!r}: {e}") from None
+        self._takeoff = traj_mod.takeoff(self._home.position_ned_m, fc.takeoff_altitude_m,
+                                         fc.takeoff_speed_m_s, self._yaw0)
+        self._loop(first)
+
+    # --- the loop ----------------------------------------------------------------------------------
+
+    def _enter(self, phase: Phase, t_v: float) -> None:
+        self._phase, self._phase_t0 = phase, t_v
+        self._phase_wall0 = time.monotonic()
+        self.result.phases.append((phase.value, t_v))
+        self._event("phase", phase.value)
+
+    def _next_state(self, pacer: Pacer | None, mark) -> StateSample | None:
+        """A state fresher than ``mark``; None when there is none yet but the last is not stale.
+        Raises _Stop on a stale state."""
+        max_age = self.fc.state_max_age_s
+        if pacer is None:
+            s = self.link.wait_fresh(mark, max_age)
+            if s is None:
+                self._stale()
+            return s
+        missed = pacer.wait()
+        self.stats.deadline_misses += missed
+        s = self.link.latest()
+        if s is not None and s.is_newer_than(mark):
+            return s
+        self.stats.skipped_no_fresh_state += 1
+        if s is None or s.state.age_s > max_age:
+            self._stale()
+        return None
+
+    def _stale(self) -> None:
+        s = self.link.latest()
+        age = s.state.age_s if s is not None else math.inf
+        raise _Stop(ExitReason.STALE_STATE,
+                    f"no fresh state for {age * 1e3:.0f} ms (bound state_max_age_s = "
+                    f"{self.fc.state_max_age_s * 1e3:.0f} ms); the vehicle or the link stopped sending")
+
+    def _loop(self, first: StateSample) -> None:
+        fc, link, ctl = self.fc, self.link, self.controller
+        pacer = None if self.sync_state else Pacer(self.rate_hz)
+        mark = None
+        last_tv = first.vehicle_time_s
+        self._enter(Phase.PRESTREAM, first.vehicle_time_s)
+        self._future: concurrent.futures.Future | None = None
+        self._confirm_deadline = math.inf
+        self._touch_t: float | None = None
+        self._interrupted = False
+        self._land_traj = None
+        sq_err, n_err, max_err = 0.0, 0, 0.0
+        try:
+            while True:
+                s = self._next_state(pacer, mark)
+                if s is None:
+                    continue
+                mark = s.mark
+                t0 = time.perf_counter()
+                st = link.status()
+                if st is None or st.heartbeat_age_s > fc.heartbeat_timeout_s:
+                    age = st.heartbeat_age_s if st else math.inf
+                    raise _Stop(ExitReason.VEHICLE_LOST,
+                                f"no vehicle HEARTBEAT for {age:.1f} s (heartbeat_timeout_s = "
+                                f"{fc.heartbeat_timeout_s:g})")
+                if self._stop_requests and not self._interrupted:
+                    self._on_interrupt(s)
+                t_v = s.vehicle_time_s
+                dt = min(max(t_v - last_tv, 0.0), 0.1)
+                last_tv = t_v
+                self._advance(s, st)
+                if self._phase is Phase.DONE:
+                    return
+                state = s.state
+                if self._phase in AIRBORNE:
+                    ref = self._reference(t_v)
+                    try:
+                        sp, info = ctl.step(state, ref, dt)
+                    except ControllerError as e:
+                        raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+                    why = check_envelope(fc, self._home, state.position_ned_m, state.velocity_ned_m_s,
+                                         state.attitude_quat, check_min_altitude=self._phase is Phase.TRACK)
+                    if why:
+                        self.result.in_envelope = False
+                        raise _Stop(ExitReason.ENVELOPE, why)
+                    tilt = math.degrees(tilt_from_quat(state.attitude_quat))
+                    self.result.max_tilt_deg = max(self.result.max_tilt_deg, tilt)
+                    if self._phase is Phase.TRACK:
+                        e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
+                        sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
+                else:
+                    ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
+                    sp = idle_setpoint(self.mode, state.euler_rad[2])
+                    info = idle_info(ctl, sp)
+                t1 = time.perf_counter()
+                try:
+                    link.send_setpoint(sp, int(round(t_v * 1000)))
+                except NotFiniteSetpoint as e:
+                    raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+                t2 = time.perf_counter()
+                age = state.age_s
+                missed = self.stats.add(age, t1 - t0, t2 - t1)
+                if self.log is not None:
+                    self.log.record_step(t_v, state, ref, info, age, t1 - t0, t2 - t1, missed,
+                                         self._phase.value)
+        except _Stop as stop:
+            self._failsafe(stop)
+            raise
+        finally:
+            if n_err:
+                self.result.track_rms_m = math.sqrt(sq_err / n_err)
+                self.result.track_max_m = max_err
+
+    # --- phase logic -----------------------------------------------------------------------------
+
+    def _reference(self, t_v: float) -> Reference:
+        t = t_v - self._phase_t0
+        if self._phase is Phase.TAKEOFF:
+            return self._takeoff.sample(t)
+        if self._phase is Phase.TRACK:
+            return self._trajectory.sample(t)
+        return self._land_traj.sample(t)
+
+    def _submit(self, fn, *args) -> None:
+        self._future = self._pool.submit(fn, *args)
+
+    def _done(self) -> CommandResult | None:
+        f = self._future
+        if f is None or not f.done():
+            return None
+        self._future = None
+        return f.result()
+
+    def _arm_until_accepted(self) -> CommandResult:
+        deadline = time.monotonic() + self.fc.arm_timeout_s
+        while True:
+            res = self.link.arm(True, retries=1)
+            if res.ok or time.monotonic() >= deadline or (
+                    res.result is not None and res.result != ACK_TEMPORARILY_REJECTED):
+                return res
+            time.sleep(0.5)
+
+    def _refused(self, res: CommandResult, doing: str) -> None:
+        st = self.link.status()
+        said = f"; the vehicle said: {st.last_text!r}" if st and st.last_text else ""
+        raise _Stop(ExitReason.REFUSED, f"{doing}: {res.describe()}{said}")
+
+    def _advance(self, s: StateSample, st) -> None:
+        """Phase transitions; runs every step before the setpoint is computed."""
+        fc, t_v = self.fc, s.vehicle_time_s
+        ph = self._phase
+        wall_in_phase = time.monotonic() - self._phase_wall0
+        if ph is Phase.PRESTREAM:
+            if wall_in_phase >= fc.pre_stream_s:
+                self._enter(Phase.ARM, t_v)
+                self._submit(self._arm_until_accepted)
+                self._confirm_deadline = math.inf
+        elif ph is Phase.ARM:
+            res = self._done()
+            if res is not None:
+                if not res.ok:
+                    self._refused(res, "arming")
+                self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
+            if self._confirm_deadline < math.inf:
+                if st.armed:
+                    self._say("armed", "armed")
+                    self._enter(Phase.OFFBOARD, t_v)
+                    self._submit(self.link.set_mode, OFFBOARD)
+                    self._confirm_deadline = math.inf
+                elif time.monotonic() > self._confirm_deadline:
+                    raise _Stop(ExitReason.REFUSED, "arming was acknowledged but the HEARTBEAT never "
+                                "showed the vehicle armed; check the vehicle's pre-arm state")
+        elif ph is Phase.OFFBOARD:
+            res = self._done()
+            if res is not None:
+                if not res.ok:
+                    self._refused(res, "switching to OFFBOARD")
+                self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
+            if self._confirm_deadline < math.inf:
+                if st.mode == OFFBOARD and st.armed:
+                    self._say("mode", "in OFFBOARD, taking off")
+                    self.controller.reset()
+                    self._enter(Phase.TAKEOFF, t_v)
+                elif time.monotonic() > self._confirm_deadline:
+                    raise _Stop(ExitReason.REFUSED, f"OFFBOARD was acknowledged but the HEARTBEAT shows "
+                                f"{st.mode.name} ({'armed' if st.armed else 'disarmed'}); check that "
+                                "setpoints reach the vehicle")
+        elif ph in COMMANDING:
+            self._check_mode(st, ph)
+            t = t_v - self._phase_t0
+            if ph is Phase.TAKEOFF and t >= self._takeoff.duration_s + fc.settle_s:
+                self._enter(Phase.TRACK, t_v)
+                self._say("track", f"tracking {self.trajectory_spec} ({self._trajectory.duration_s:.1f} s)")
+            elif ph is Phase.TRACK and t >= self._trajectory.duration_s + fc.settle_s:
+                end = self._trajectory.sample(self._trajectory.duration_s)
+                self._start_landing(end.position_ned_m, t_v)
+            elif ph is Phase.LAND:
+                self._detect_touchdown(s, st, t_v)
+            elif ph is Phase.TOUCHDOWN and t >= IDLE_AFTER_TOUCHDOWN_S:
+                self._enter(Phase.DISARM, t_v)
+                self._submit(self.link.arm, False)
+            elif ph is Phase.DISARM:
+                res = self._done()
+                if res is not None and not res.ok:
+                    self._say("warning", f"{res.describe()}; forcing the disarm on the ground")
+                    self._submit(self.link.arm, False, True)
+                if not st.armed:
+                    self._say("disarmed", "landed and disarmed")
+                    self._enter(Phase.DONE, t_v)
+                    if self._interrupted:
+                        raise _Stop(ExitReason.INTERRUPTED, "landed and disarmed after the interrupt")
+                elif time.monotonic() - self._phase_wall0 > 2 * CONFIRM_TIMEOUT_S:
+                    raise _Stop(ExitReason.REFUSED, "the vehicle stays armed after disarm commands; "
+                                "disarm it from the ground station")
+
+    def _check_mode(self, st, ph: Phase) -> None:
+        if ph in (Phase.TOUCHDOWN, Phase.DISARM):
+            return      # the vehicle may disarm by itself once it detects the landing
+        if st.mode != OFFBOARD or not st.armed:
+            raise _Stop(ExitReason.MODE_LOST,
+                        f"the vehicle is now in {st.mode.name}, {'armed' if st.armed else 'disarmed'} "
+                        f"during {ph.value}; not fighting it: stopped commanding")
+
+    def _start_landing(self, from_ned_m: np.ndarray, t_v: float) -> None:
+        ground = float(self._home.position_ned_m[2]) + LAND_BELOW_GROUND_M
+        self._land_traj = traj_mod.land(from_ned_m, ground, self.fc.land_speed_m_s,
+                                        float(self._trajectory.sample(0.0).yaw_rad))
+        self._touch_t = None
+        self._enter(Phase.LAND, t_v)
+        self._say("land", "landing")
+
+    def _detect_touchdown(self, s: StateSample, st, t_v: float) -> None:
+        height = float(self._home.position_ned_m[2] - s.state.position_ned_m[2])
+        slow = abs(float(s.state.velocity_ned_m_s[2])) < TOUCHDOWN_SPEED_M_S
+        down = (st.landed_state == LANDED_STATE_ON_GROUND) or height < TOUCHDOWN_HEIGHT_M
+        t_land = t_v - self._phase_t0
+        if down and slow and t_land > 0.5 * self._land_traj.duration_s:
+            if self._touch_t is None:
+                self._touch_t = t_v
+            if t_v - self._touch_t >= TOUCHDOWN_HOLD_S:
+                self._enter(Phase.TOUCHDOWN, t_v)
+        else:
+            self._touch_t = None
+
+    def _on_interrupt(self, s: StateSample) -> None:
+        self._interrupted = True
+        ph = self._phase
+        if ph in (Phase.TAKEOFF, Phase.TRACK):
+            self._say("interrupt", "interrupted: landing here (Ctrl-C again to stop at once)")
+            p = s.state.position_ned_m.copy()
+            self._trajectory_yaw = s.state.euler_rad[2]
+            self._start_landing(p, s.vehicle_time_s)
+        elif ph in (Phase.PRESTREAM, Phase.ARM, Phase.OFFBOARD):
+            raise _Stop(ExitReason.INTERRUPTED, "interrupted before take-off")
+        # land, touchdown, disarm: already on the way down
+
+    # --- failsafe --------------------------------------------------------------------------------
+
+    def _failsafe(self, stop: _Stop) -> None:
+        """Stop commanding; when the vehicle may be airborne, ask it to hold or land by itself."""
+        link = self.link
+        link.stop_setpoints()
+        ph = self._phase
+        self._say("failsafe" if stop.reason is not ExitReason.INTERRUPTED else "stop",
+                  f"{stop.reason.name} during {ph.value}: {stop.detail}")
+        if stop.reason is ExitReason.MODE_LOST:
+            return
+        st = link.status()
+        armed = st is not None and st.armed
+        if ph in AIRBORNE or (ph in (Phase.TOUCHDOWN, Phase.DISARM) and armed):
+            action = self.fc.failsafe if ph in AIRBORNE else "land"
+            try:
+                res = link.land() if action == "land" else link.hold()
+            except LinkError as e:
+                res = None
+                self.result.failsafe_action = f"{action}: {e}"
+            if res is not None:
+                self.result.failsafe_action = f"{action}: {res.describe()}"
+            self._say("failsafe", f"asked the vehicle to {action}: {self.result.failsafe_action}")
+        elif armed and ph in (Phase.ARM, Phase.OFFBOARD, Phase.PRESTREAM):
+            res = link.arm(False, retries=2)
+            self.result.failsafe_action = f"disarm: {res.describe()}"
+            self._say("failsafe", f"on the ground: {self.result.failsafe_action}")

@@ -1,0 +1,165 @@
+"""The default link: pymavlink, every message ours (see :mod:`offboard.link` for the interface).
+
+State from ATTITUDE_QUATERNION (or ATTITUDE), LOCAL_POSITION_NED (or ODOMETRY); commands as
+COMMAND_LONG, each waiting for its COMMAND_ACK; setpoints only when the flight code sends one
+(nothing here re-sends on its own, so a hung controller stops the stream and the flight stack's
+offboard-loss failsafe takes over).
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from ..state import Setpoint
+from . import CommandResult, LinkCounters, StreamResult, VehicleStatus
+from .assembler import StateAssembler, StateSample
+from .encode import encode_setpoint
+from .px4 import (ACK_IN_PROGRESS, CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND,
+                  CMD_SET_MESSAGE_INTERVAL, FORCE_ARM_MAGIC, HOLD, LAND,
+                  MODE_FLAG_CUSTOM_MODE_ENABLED, Px4Mode)
+from .transport import Transport
+
+STREAMS = (("ATTITUDE_QUATERNION", mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, None),
+           ("LOCAL_POSITION_NED", mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, None),
+           ("EXTENDED_SYS_STATE", mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0))
+ACK_TIMEOUT_S = 1.0
+
+
+class PymavlinkLink:
+    name = "pymavlink"
+
+    def __init__(self, url: str, on_frame=None, **transport_kwargs):
+        self.transport = Transport(url, on_frame=on_frame, **transport_kwargs)
+        self.assembler = StateAssembler()
+        self._acks: dict[int, int] = {}
+        self._ack_cond = threading.Condition()
+        self._confirmation = 0
+        self.transport.handlers.append(self._on_message)
+
+    @property
+    def counters(self) -> LinkCounters:
+        c = self.transport.counters
+        c.rx_rejected = max(c.rx_rejected, self.assembler.rejected)
+        return c
+
+    # --- lifecycle -------------------------------------------------------------------------
+
+    def connect(self, timeout_s: float) -> VehicleStatus:
+        self.transport.open()
+        return self.transport.wait_heartbeat(timeout_s)
+
+    def close(self) -> None:
+        self.transport.close()
+
+    def status(self) -> VehicleStatus | None:
+        return self.transport.status()
+
+    # --- receiving -----------------------------------------------------------------------
+
+    def _on_message(self, msg) -> None:
+        if not self.transport.from_vehicle(msg):
+            return
+        t = msg.get_type()
+        a = self.assembler
+        if t == "ATTITUDE_QUATERNION":
+            a.attitude((msg.q1, msg.q2, msg.q3, msg.q4),
+                       (msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_boot_ms / 1000.0)
+        elif t == "ATTITUDE":
+            a.attitude_euler(msg.roll, msg.pitch, msg.yaw,
+                             (msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_boot_ms / 1000.0)
+        elif t == "LOCAL_POSITION_NED":
+            a.position((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), msg.time_boot_ms / 1000.0)
+        elif t == "ODOMETRY":
+            a.odometry((msg.x, msg.y, msg.z), tuple(msg.q), (msg.vx, msg.vy, msg.vz),
+                       (msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_usec / 1e6,
+                       int(msg.child_frame_id))
+        elif t == "COMMAND_ACK":
+            self.transport.counters.acks_received += 1
+            with self._ack_cond:
+                self._acks[int(msg.command)] = int(msg.result)
+                self._ack_cond.notify_all()
+
+    def latest(self) -> StateSample | None:
+        return self.assembler.latest()
+
+    def wait_fresh(self, mark, timeout_s: float) -> StateSample | None:
+        return self.assembler.wait_fresh(mark, timeout_s)
+
+    # --- sending -------------------------------------------------------------------------
+
+    def send_setpoint(self, sp: Setpoint, time_boot_ms: int) -> None:
+        tr = self.transport
+        msg = encode_setpoint(sp, tr.target_system or 1, tr.target_component or 1, time_boot_ms)
+        tr.send(msg)
+        tr.counters.setpoints_sent += 1
+
+    def stop_setpoints(self) -> None:
+        """Nothing to stop: this backend sends a setpoint only when asked to."""
+
+    def command_long(self, command: int, params: tuple[float, ...], what: str = "",
+                     retries: int = 3, timeout_s: float = ACK_TIMEOUT_S) -> CommandResult:
+        """Send COMMAND_LONG and wait for its ACK; resend (confirmation + 1) on silence or a
+        temporary rejection, up to ``retries`` attempts."""
+        tr = self.transport
+        p = list(params) + [0.0] * (7 - len(params))
+        result: int | None = None
+        for attempt in range(1, retries + 1):
+            with self._ack_cond:
+                self._acks.pop(command, None)
+            tr.send(mavlink.MAVLink_command_long_message(
+                tr.target_system or 1, tr.target_component or 1, command, attempt - 1, *p))
+            tr.counters.commands_sent += 1
+            result = self._wait_ack(command, timeout_s)
+            if result is not None and result not in (1,):
+                return CommandResult(command, result, attempt, what)
+            if result == 1 and attempt < retries:
+                time.sleep(min(0.5, timeout_s))
+        return CommandResult(command, result, retries, what)
+
+    def _wait_ack(self, command: int, timeout_s: float) -> int | None:
+        deadline = time.monotonic() + timeout_s
+        with self._ack_cond:
+            while True:
+                r = self._acks.get(command)
+                if r is not None and r != ACK_IN_PROGRESS:
+                    return r
+                if r == ACK_IN_PROGRESS:
+                    # the command is running: give it the full timeout again
+                    self._acks.pop(command, None)
+                    deadline = time.monotonic() + timeout_s
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._ack_cond.wait(left)
+
+    def request_streams(self, rate_hz: float) -> list[StreamResult]:
+        out = []
+        for name, msg_id, fixed in STREAMS:
+            hz = fixed or rate_hz
+            r = self.command_long(CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz),
+                                  what=f"SET_MESSAGE_INTERVAL {name} {hz:g} Hz")
+            out.append(StreamResult(name, hz, r))
+        return out
+
+    def set_mode(self, mode: Px4Mode, retries: int = 3) -> CommandResult:
+        return self.command_long(CMD_DO_SET_MODE, (MODE_FLAG_CUSTOM_MODE_ENABLED, mode.main, mode.sub),
+                                 what=f"set mode {mode.name}", retries=retries)
+
+    def arm(self, arm: bool, force: bool = False, retries: int = 3) -> CommandResult:
+        return self.command_long(CMD_COMPONENT_ARM_DISARM,
+                                 (1.0 if arm else 0.0, FORCE_ARM_MAGIC if force else 0.0),
+                                 what=("force " if force else "") + ("arm" if arm else "disarm"),
+                                 retries=retries)
+
+    def land(self) -> CommandResult:
+        r = self.set_mode(LAND, retries=2)
+        if r.ok:
+            return r
+        return self.command_long(CMD_NAV_LAND, (0, 0, 0, math.nan, math.nan, math.nan, math.nan),
+                                 what="land (NAV_LAND)", retries=2)
+
+    def hold(self) -> CommandResult:
+        return self.set_mode(HOLD, retries=2)

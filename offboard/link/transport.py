@@ -1,0 +1,210 @@
+"""The byte pipe both backends share: a pymavlink connection, a receive thread, logged sends.
+
+It owns the socket (or serial port) so that every frame in and out reaches the flight log, and
+tracks what the vehicle's HEARTBEAT, EXTENDED_SYS_STATE and STATUSTEXT say. Garbage on the wire
+is counted and dropped, never raised.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+os.environ.setdefault("MAVLINK20", "1")   # our frames are MAVLink 2 from the first byte
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from . import FrameSink, LinkCounters, LinkError, NoHeartbeatError, VehicleStatus, normalize_url  # noqa: E402
+from .px4 import (MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER,  # noqa: E402
+                  MAV_TYPE_ONBOARD_CONTROLLER, MODE_FLAG_SAFETY_ARMED, Px4Mode)
+
+# HEARTBEAT types that are not a vehicle: GCS, onboard controller, gimbal, ADSB, camera...
+NOT_A_VEHICLE_TYPES = frozenset({6, 18, 26, 27, 30, 31})
+MAV_STATE_ACTIVE = 4
+
+
+class Transport:
+    """A MAVLink connection with a receive thread calling ``handler(msg)`` for each good frame."""
+
+    def __init__(self, url: str, on_frame: FrameSink | None = None, source_system: int = 1,
+                 source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+                 target_system: int | None = None, target_component: int | None = None,
+                 baud: int = 57600):
+        self.url = normalize_url(url)
+        self.on_frame = on_frame
+        self.source_system = source_system
+        self.source_component = source_component
+        self.target_system = target_system
+        self.target_component = target_component
+        self.baud = baud
+        self.counters = LinkCounters()
+        self.handlers: list = []
+        self._conn = None
+        self._send_lock = threading.Lock()
+        self._status_lock = threading.Lock()
+        self._hb_event = threading.Event()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._last_hb: mavlink.MAVLink_heartbeat_message | None = None
+        self._last_hb_t = 0.0
+        self._landed_state: int | None = None
+        self._last_text = ""
+        self.heartbeat_enabled = True
+
+    # --- lifecycle -------------------------------------------------------------------------
+
+    def open(self) -> None:
+        try:
+            self._conn = mavutil.mavlink_connection(
+                self.url, baud=self.baud, source_system=self.source_system,
+                source_component=self.source_component, dialect="common", autoreconnect=True)
+        except Exception as e:  # pymavlink raises many kinds for a bad URL or a busy port
+            raise LinkError(f"cannot open {self.url!r}: {e}. Use a pymavlink connection string "
+                            "such as udpin:0.0.0.0:14540, udpout:127.0.0.1:14580, "
+                            "tcp:127.0.0.1:5760 or /dev/ttyUSB0 with --baud") from None
+        self._conn.mav.robust_parsing = True
+        for target, name in ((self._rx_loop, "mavlink-rx"), (self._hb_loop, "mavlink-hb")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except OSError:
+                pass
+
+    @property
+    def mav(self):
+        return self._conn.mav
+
+    # --- sending -------------------------------------------------------------------------
+
+    def send(self, msg) -> None:
+        """Pack and send one message (thread-safe), log it, count it."""
+        if self._conn is None:
+            raise LinkError("link not open")
+        with self._send_lock:
+            buf = msg.pack(self._conn.mav)
+            self._conn.mav.seq = (self._conn.mav.seq + 1) % 256
+            self._conn.write(buf)
+        self._count_tx(msg.get_type(), buf)
+
+    def write_raw(self, buf: bytes, msg_type: str = "RAW") -> None:
+        """Send bytes another MAVLink stack packed (MAVSDK), logging them like our own."""
+        with self._send_lock:
+            self._conn.write(buf)
+        self._count_tx(msg_type, buf)
+
+    def _count_tx(self, msg_type: str, buf: bytes) -> None:
+        self.counters.tx_messages += 1
+        key = f"tx.{msg_type}"
+        self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
+        if self.on_frame is not None:
+            self.on_frame(bytes(buf), time.time())
+
+    def _hb_loop(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            if self.heartbeat_enabled:
+                try:
+                    self.send(mavlink.MAVLink_heartbeat_message(
+                        MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0,
+                        MAV_STATE_ACTIVE, 3))
+                    self.counters.heartbeats_sent += 1
+                except (OSError, LinkError):
+                    pass
+            next_t += 1.0
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    # --- receiving -----------------------------------------------------------------------
+
+    def _rx_loop(self) -> None:
+        conn = self._conn
+        while not self._stop.is_set():
+            try:
+                msg = conn.recv_msg()
+            except Exception:  # a malformed frame or a closed socket: count, keep going
+                self.counters.rx_bad += 1
+                msg = None
+                if self._stop.is_set():
+                    return
+            if msg is None:
+                try:
+                    conn.select(0.02)
+                except Exception:
+                    self._stop.wait(0.02)
+                continue
+            if msg.get_type() == "BAD_DATA":
+                self.counters.rx_bad += 1
+                continue
+            self.counters.rx_messages += 1
+            key = f"rx.{msg.get_type()}"
+            self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
+            if self.on_frame is not None:
+                self.on_frame(bytes(msg.get_msgbuf()), time.time())
+            self._track(msg)
+            for h in self.handlers:
+                try:
+                    h(msg)
+                except (ValueError, TypeError, AttributeError, IndexError):
+                    self.counters.rx_rejected += 1
+
+    def from_vehicle(self, msg) -> bool:
+        return (self.target_system is not None and msg.get_srcSystem() == self.target_system
+                and msg.get_srcComponent() == self.target_component)
+
+    def _track(self, msg) -> None:
+        t = msg.get_type()
+        if t == "HEARTBEAT":
+            if self.target_system is None:
+                if msg.type in NOT_A_VEHICLE_TYPES or msg.autopilot == MAV_AUTOPILOT_INVALID:
+                    return
+                if msg.get_srcSystem() == 0:
+                    return
+                self.target_system = msg.get_srcSystem()
+                self.target_component = msg.get_srcComponent()
+            elif self.target_component is None and msg.get_srcSystem() == self.target_system:
+                if msg.type in NOT_A_VEHICLE_TYPES:
+                    return
+                self.target_component = msg.get_srcComponent()
+            if not self.from_vehicle(msg):
+                return
+            with self._status_lock:
+                self._last_hb, self._last_hb_t = msg, time.monotonic()
+            self._hb_event.set()
+        elif t == "EXTENDED_SYS_STATE" and msg.get_srcSystem() == self.target_system:
+            self._landed_state = int(msg.landed_state)
+        elif t == "STATUSTEXT" and msg.get_srcSystem() == self.target_system:
+            self._last_text = str(msg.text).rstrip("\x00")
+
+    def wait_heartbeat(self, timeout_s: float) -> VehicleStatus:
+        if not self._hb_event.wait(timeout_s):
+            who = (f"system {self.target_system}" if self.target_system is not None
+                   else "any vehicle")
+            raise NoHeartbeatError(
+                f"no HEARTBEAT from {who} on {self.url} within {timeout_s:g} s "
+                f"({self.counters.rx_messages} MAVLink messages, {self.counters.rx_bad} bad frames "
+                f"received). Check that the vehicle or simulator runs and sends to this address "
+                f"(PX4 SITL sends to 127.0.0.1:14540: use udpin:0.0.0.0:14540), and that no "
+                f"other program holds the port.")
+        st = self.status()
+        assert st is not None
+        return st
+
+    def status(self) -> VehicleStatus | None:
+        with self._status_lock:
+            hb, t = self._last_hb, self._last_hb_t
+        if hb is None:
+            return None
+        return VehicleStatus(
+            system_id=hb.get_srcSystem(), component_id=hb.get_srcComponent(),
+            mode=Px4Mode.from_custom_mode(int(hb.custom_mode)),
+            armed=bool(hb.base_mode & MODE_FLAG_SAFETY_ARMED), system_status=int(hb.system_status),
+            heartbeat_age_s=time.monotonic() - t, landed_state=self._landed_state,
+            last_text=self._last_text)

@@ -1,0 +1,85 @@
+"""Loop timing: a drift-free fixed-rate pacer and per-step timing statistics.
+
+The pacer's tick k is at ``t0 + k / rate_hz`` on the monotonic clock, so rounding and late wakes
+never accumulate; a step that overruns its period counts as a deadline miss and the pacer skips
+to the next future tick instead of bursting to catch up.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0
+
+
+class Pacer:
+    """Wake at ``rate_hz`` on ``time.monotonic()``, without drift."""
+
+    def __init__(self, rate_hz: float, clock=time.monotonic, sleep=time.sleep):
+        if not MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ:
+            raise ValueError(f"loop rate must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz, got {rate_hz:g}")
+        self.period_s = 1.0 / rate_hz
+        self._clock, self._sleep = clock, sleep
+        self._t0 = clock()
+        self._k = 0
+        self.missed_ticks = 0
+
+    def next_tick_s(self) -> float:
+        return self._t0 + (self._k + 1) * self.period_s
+
+    def wait(self) -> int:
+        """Sleep to the next tick; returns how many ticks were missed (0 when on time)."""
+        target = self.next_tick_s()
+        now = self._clock()
+        missed = 0
+        if now > target:
+            # Late: land on the next tick still in the future.
+            k_now = math.floor((now - self._t0) / self.period_s)
+            missed = k_now - self._k
+            self._k = k_now
+            target = self.next_tick_s()
+        self._k += 1
+        self.missed_ticks += missed
+        delay = target - self._clock()
+        if delay > 0:
+            self._sleep(delay)
+        return missed
+
+
+@dataclass
+class LoopStats:
+    """Per-step timing samples (s) and counts, summarised for the report."""
+
+    period_s: float
+    state_age_s: list[float] = field(default_factory=list)
+    compute_s: list[float] = field(default_factory=list)
+    send_s: list[float] = field(default_factory=list)
+    latency_s: list[float] = field(default_factory=list)   # state arrival -> setpoint sent
+    deadline_misses: int = 0
+    skipped_no_fresh_state: int = 0
+
+    def add(self, state_age_s: float, compute_s: float, send_s: float) -> bool:
+        """Record one step; True when it missed its deadline (took longer than one period)."""
+        self.state_age_s.append(state_age_s)
+        self.compute_s.append(compute_s)
+        self.send_s.append(send_s)
+        self.latency_s.append(state_age_s + compute_s + send_s)
+        missed = compute_s + send_s > self.period_s
+        self.deadline_misses += int(missed)
+        return missed
+
+    def summary(self) -> dict:
+        def pct(xs: list[float], p: float) -> float | None:
+            return float(np.percentile(xs, p)) * 1e3 if xs else None
+        return {
+            "steps": len(self.compute_s),
+            "latency_ms_p50": pct(self.latency_s, 50), "latency_ms_p99": pct(self.latency_s, 99),
+            "state_age_ms_p50": pct(self.state_age_s, 50), "state_age_ms_p99": pct(self.state_age_s, 99),
+            "compute_ms_p50": pct(self.compute_s, 50), "compute_ms_p99": pct(self.compute_s, 99),
+            "send_ms_p99": pct(self.send_s, 99),
+            "deadline_misses": self.deadline_misses,
+            "skipped_no_fresh_state": self.skipped_no_fresh_state,
+        }
