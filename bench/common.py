@@ -1,0 +1,80 @@
+"""What every benchmark shares: percentiles, the machine's description, the table, the JSON file."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+RESULTS_DIR = Path("bench/results")
+PACKAGES = ("numpy", "scipy", "control", "pymavlink", "mavsdk", "quad-offboard")
+
+
+def summarize(samples: Iterable[float]) -> dict[str, float]:
+    """Median, percentiles and spread of ``samples`` (same unit as the samples)."""
+    a = np.asarray(list(samples), dtype=float)
+    if a.size == 0:
+        return {"n": 0}
+    p = np.percentile(a, [25, 50, 75, 90, 99, 99.9])
+    return {"n": int(a.size), "min": float(a.min()), "p25": float(p[0]), "p50": float(p[1]),
+            "p75": float(p[2]), "p90": float(p[3]), "p99": float(p[4]), "p99_9": float(p[5]),
+            "max": float(a.max()), "mean": float(a.mean()), "iqr": float(p[2] - p[0])}
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict[str, Any]:
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "python": sys.version.split()[0],
+            "platform": platform.platform(), "packages": versions,
+            "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]]) -> str:
+    """Rows as an aligned text table; columns are (key, header, format)."""
+    cells = [[h for _, h, _ in columns]]
+    for row in rows:
+        cells.append([("-" if row.get(k) is None else format(row[k], f)) for k, _, f in columns])
+    widths = [max(len(r[i]) for r in cells) for i in range(len(columns))]
+    lines = ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))) for r in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--smoke", action="store_true", help="a run of seconds that checks the benchmark works")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE.json",
+                   help=f"where to write the JSON (default {RESULTS_DIR}/NAME.json)")
+    return p
+
+
+def write_result(name: str, result: dict[str, Any], out: Path | None) -> Path:
+    """Write the benchmark's JSON (with the machine's description) atomically; return its path."""
+    path = out or RESULTS_DIR / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"benchmark": name, "machine": machine_info(), **result}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+    return path
