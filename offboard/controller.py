@@ -7,8 +7,9 @@ Per step (``Controller.step``):
    the yaw error is wrapped to (-pi, pi], so the hover linearization holds at any heading: the
    design's x/y are heading-frame forward/right.
 2. Feedforward from the reference acceleration: ``a_ref - g e3 = -T/m b3`` gives the thrust
-   ``T_ff`` and the tilt (phi_ref, theta_ref) the reference needs (and, for the rates design, the
-   body rates of the reference yaw rate). The attitude errors are taken against that tilt.
+   ``T_ff`` and the tilt (phi_ref, theta_ref) the reference needs; its time derivative (from the
+   reference jerk and yaw rate) gives the body rates of the reference attitude. The attitude and
+   rate errors are taken against those; the rates design sends those rates as its feedforward.
 3. u = u_trim + u_ff - K e (``u_trim + u_ff`` is the feedforward command).
 4. Limits (``ControllerConfig``): collective within [min, max]_thrust_frac of 4 u_max, body
    rates within max_rate_dps, commanded tilt within max_tilt_deg; in thrust-torque mode the
@@ -92,6 +93,7 @@ class StepInfo:
     integral: tuple[float, float, float, float]   # world-frame integrals x, y, z (m s), psi (rad s)
     error_names: tuple[str, ...]
     command_names: tuple[str, ...]
+    rates_ff_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)   # body rates of the reference attitude
 
     @property
     def saturated(self) -> bool:
@@ -251,14 +253,31 @@ class Controller:
             t_ff = self.m * math.sqrt(af * af + ar_ * ar_ + vzf * vzf)
             theta_ref = math.atan2(-af, vzf)
             phi_ref = math.atan2(ar_, math.hypot(af, vzf))
+            # Tilt rate from the jerk: d/dt of the heading-frame thrust direction, the frame
+            # turning at the reference yaw rate (the vehicle follows it).
+            jr = ref.jerk_ned_m_s3
+            jn, je, jd = (0.0, 0.0, 0.0) if jr is None else (float(jr[0]), float(jr[1]), float(jr[2]))
+            if not math.isfinite(jn + je + jd):
+                raise ControllerError(f"non-finite reference jerk: {jr}")
+            daf = c * jn + s * je + yaw_rate_ref * ar_
+            dar = -s * jn + c * je - yaw_rate_ref * af
+            # Thrust direction (-af, -ar, vzf) and its derivative (-daf, -dar, -jd).
+            h2 = af * af + vzf * vzf
+            theta_rate = (vzf * -daf - (-af) * -jd) / h2
+            h = math.sqrt(h2)
+            dh = ((-af) * -daf + vzf * -jd) / h
+            phi_rate = (h * dar - ar_ * dh) / (h2 + ar_ * ar_)
             lim = self.max_tilt_rad
-            theta_ref = min(max(theta_ref, -lim), lim)
-            phi_ref = min(max(phi_ref, -lim), lim)
-            # Body rates of the reference attitude turning at the reference yaw rate (T of seed 000).
-            ct = math.cos(theta_ref)
-            p_ref = -math.sin(theta_ref) * yaw_rate_ref
-            q_ref = math.sin(phi_ref) * ct * yaw_rate_ref
-            r_ref = math.cos(phi_ref) * ct * yaw_rate_ref
+            if abs(theta_ref) > lim:
+                theta_ref, theta_rate = math.copysign(lim, theta_ref), 0.0
+            if abs(phi_ref) > lim:
+                phi_ref, phi_rate = math.copysign(lim, phi_ref), 0.0
+            # Body rates of the reference attitude (T of seed 000 applied to the Euler rates).
+            sf, cf = math.sin(phi_ref), math.cos(phi_ref)
+            st, ct = math.sin(theta_ref), math.cos(theta_ref)
+            p_ref = phi_rate - st * yaw_rate_ref
+            q_ref = cf * theta_rate + sf * ct * yaw_rate_ref
+            r_ref = -sf * theta_rate + cf * ct * yaw_rate_ref
         else:
             t_ff, phi_ref, theta_ref = self.m * self.g, 0.0, 0.0
             p_ref, q_ref, r_ref = 0.0, 0.0, yaw_rate_ref
@@ -303,7 +322,8 @@ class Controller:
                         thrust_ff_n=t_ff, phi_ref_rad=phi_ref, theta_ref_rad=theta_ref,
                         thrust_saturated=thrust_sat, attitude_saturated=att_sat, error_clamped=clamped,
                         integrating=integrating, integral=tuple(self._integral.tolist()),
-                        error_names=self.error_names, command_names=self.command_names)
+                        error_names=self.error_names, command_names=self.command_names,
+                        rates_ff_rad_s=(p_ref, q_ref, r_ref))
         return setpoint, info
 
     def _mix(self, wrench: np.ndarray) -> np.ndarray:

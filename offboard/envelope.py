@@ -70,10 +70,21 @@ class FlightConfig:
     connect_timeout_s: float = 15.0
     arm_timeout_s: float = 10.0
 
+    def options_for(self, trajectory: str) -> dict[str, Any]:
+        """The options ``trajectory_options`` gives the named shape (a file: its "file" entry)."""
+        key = trajectory.lower() if trajectory.lower() in ("hover", "circle", "figure8") else "file"
+        return dict(self.trajectory_options.get(key, {}))
+
     @classmethod
     def from_config(cls, cfg: Config) -> "FlightConfig":
         t = check_table(cfg.path, "flight", cfg.raw.get("flight", {}), FLIGHT_SCHEMA)
-        t["trajectory_options"] = dict(t["trajectory_options"] or {})
+        opts = dict(t["trajectory_options"] or {})
+        for shape, table in opts.items():
+            if not isinstance(table, Mapping):
+                raise ConfigError(cfg.path, f"flight.trajectory_options.{shape}",
+                                  "must be a table of options for that trajectory, e.g. "
+                                  "figure8 = { period_s = 12.0 }")
+        t["trajectory_options"] = {k: dict(v) for k, v in opts.items()}
         lo, hi = t["altitude_band_m"]
         if not lo < t["takeoff_altitude_m"] < hi:
             raise ConfigError(cfg.path, "flight.takeoff_altitude_m",

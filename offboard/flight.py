@@ -28,6 +28,7 @@ import concurrent.futures
 import enum
 import math
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -52,8 +53,9 @@ TOUCHDOWN_SPEED_M_S = 0.3
 TOUCHDOWN_HOLD_S = 0.3
 # The landing reference ends this far below the start point (m) so the descent does not stall
 # just above the ground.
-LAND_BELOW_GROUND_M = 0.3
+LAND_BELOW_GROUND_M = 0.05
 IDLE_AFTER_TOUCHDOWN_S = 0.5
+BRAKE_DECEL_M_S2 = 1.5        # horizontal deceleration of the stop before an interrupt landing
 CONFIRM_TIMEOUT_S = 3.0        # wall time for a HEARTBEAT to confirm an accepted command
 LANDED_STATE_ON_GROUND = 1
 
@@ -89,6 +91,7 @@ class Phase(enum.Enum):
 
 
 AIRBORNE = (Phase.TAKEOFF, Phase.TRACK, Phase.LAND)
+GROUND_PHASES = (Phase.PRESTREAM, Phase.ARM, Phase.OFFBOARD, Phase.TOUCHDOWN, Phase.DISARM)
 COMMANDING = (Phase.TAKEOFF, Phase.TRACK, Phase.LAND, Phase.TOUCHDOWN, Phase.DISARM)
 
 
@@ -157,6 +160,41 @@ def _wire_attrs(sp: Setpoint) -> tuple[str, ...]:
     return ("thrust", "roll", "pitch", "yaw")
 
 
+class Brake:
+    """A stop from ``velocity_ned_m_s`` at constant deceleration ``decel_m_s2`` (m/s^2), then rest:
+    the reference an interrupt flies before it lands, so a vehicle crossing the figure-8 at speed
+    is not asked to stop dead on the spot."""
+
+    def __init__(self, position_ned_m: np.ndarray, velocity_ned_m_s: np.ndarray, yaw_rad: float,
+                 decel_m_s2: float = BRAKE_DECEL_M_S2):
+        self.p0 = np.asarray(position_ned_m, dtype=float).copy()
+        self.v0 = np.asarray(velocity_ned_m_s, dtype=float).copy()
+        self.v0[2] = 0.0          # the altitude is held; only the horizontal motion is stopped
+        speed = float(np.linalg.norm(self.v0))
+        self.duration_s = speed / decel_m_s2
+        self.a = -self.v0 / self.duration_s if speed > 0 else np.zeros(3)
+        self.yaw_rad = float(yaw_rad)
+
+    def sample(self, t_s: float) -> Reference:
+        t = min(max(t_s, 0.0), self.duration_s)
+        accel = self.a if 0.0 <= t_s < self.duration_s else np.zeros(3)
+        return Reference(self.p0 + self.v0 * t + 0.5 * self.a * t * t, self.v0 + self.a * t, accel.copy(),
+                         self.yaw_rad, 0.0)
+
+
+class Then:
+    """``first`` then ``second`` (each a trajectory with ``duration_s`` and ``sample``)."""
+
+    def __init__(self, first, second):
+        self.first, self.second = first, second
+        self.duration_s = first.duration_s + second.duration_s
+
+    def sample(self, t_s: float) -> Reference:
+        if t_s < self.first.duration_s:
+            return self.first.sample(t_s)
+        return self.second.sample(t_s - self.first.duration_s)
+
+
 def _hold_ref(position_ned_m: np.ndarray, yaw_rad: float) -> Reference:
     z = np.zeros(3)
     return Reference(np.asarray(position_ned_m, dtype=float).copy(), z, z, float(yaw_rad), 0.0)
@@ -182,6 +220,8 @@ class Flight:
         self.result = FlightResult(ExitReason.COMPLETE)
         self.stats = LoopStats(period_s=1.0 / self.rate_hz)
         self._stop_requests = 0
+        self._phase: Phase | None = None
+        self._finished = threading.Event()
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="commands")
         self._t_wall0 = time.monotonic()
 
@@ -190,8 +230,9 @@ class Flight:
     def request_stop(self) -> None:
         """First call: land and disarm. Second: raise :class:`Interrupt` (end at once)."""
         self._stop_requests += 1
-        if self._stop_requests >= 2:
-            raise Interrupt("second interrupt")
+        if self._stop_requests >= 2 or self._phase is None:
+            # Second time, or before the loop runs (nothing commanded yet): end at once.
+            raise Interrupt("second interrupt" if self._stop_requests >= 2 else "interrupted")
 
     # --- logging helpers -----------------------------------------------------------------------
 
@@ -214,17 +255,16 @@ class Flight:
             self._fly()
         except _Stop as s:
             r.reason, r.detail = s.reason, s.detail
-        except Interrupt:
+        except Interrupt as e:
             self.link.stop_setpoints()
-            r.reason, r.detail = ExitReason.INTERRUPTED, ("second interrupt: stopped commanding at once; "
-                                                          "the vehicle's offboard-loss failsafe takes over")
+            r.reason = ExitReason.INTERRUPTED
+            r.detail = (f"{e}: stopped commanding at once; the vehicle's offboard-loss failsafe takes over"
+                        if self._phase is not None else "interrupted before the flight started")
         finally:
+            self._finished.set()
             self._pool.shutdown(wait=False, cancel_futures=True)
             r.timing = self.stats.summary()
             r.counters = self.link.counters.as_dict()
-        if r.reason in (ExitReason.STALE_STATE, ExitReason.VEHICLE_LOST, ExitReason.ENVELOPE,
-                        ExitReason.NOT_FINITE, ExitReason.MODE_LOST, ExitReason.REFUSED):
-            r.in_envelope = r.in_envelope and r.reason is not ExitReason.ENVELOPE
         self._say("exit", f"{r.reason.name} (exit {r.exit_code}): {r.reason.text}"
                   + (f"; {r.detail}" if r.detail else ""))
         return r
@@ -275,15 +315,23 @@ class Flight:
         Raises _Stop on a stale state."""
         max_age = self.fc.state_max_age_s
         if pacer is None:
+            if self._phase in GROUND_PHASES:
+                # Waiting on wall-clock things (ACKs, heartbeats): do not race the vehicle's
+                # clock ahead (lockstep) while they come.
+                self._ground_pacer.wait()
             s = self.link.wait_fresh(mark, max_age)
             if s is None:
                 self._stale()
             return s
         missed = pacer.wait()
-        self.stats.deadline_misses += missed
-        s = self.link.latest()
-        if s is not None and s.is_newer_than(mark):
+        if self._phase in AIRBORNE:
+            self.stats.late_ticks += missed
+        # A state due at about the tick (a stream at the loop rate beats against the timer)
+        # is worth half a period; a tick without one sends nothing.
+        s = self.link.wait_fresh(mark, 0.5 * pacer.period_s)
+        if s is not None:
             return s
+        s = self.link.latest()
         self.stats.skipped_no_fresh_state += 1
         if s is None or s.state.age_s > max_age:
             self._stale()
@@ -299,6 +347,7 @@ class Flight:
     def _loop(self, first: StateSample) -> None:
         fc, link, ctl = self.fc, self.link, self.controller
         pacer = None if self.sync_state else Pacer(self.rate_hz)
+        self._ground_pacer = Pacer(self.rate_hz)
         mark = None
         last_tv = first.vehicle_time_s
         self._enter(Phase.PRESTREAM, first.vehicle_time_s)
@@ -355,9 +404,13 @@ class Flight:
                     link.send_setpoint(sp, int(round(t_v * 1000)))
                 except NotFiniteSetpoint as e:
                     raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+                except (LinkError, OSError) as e:
+                    raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
                 t2 = time.perf_counter()
                 age = state.age_s
-                missed = self.stats.add(age, t1 - t0, t2 - t1)
+                # Timing statistics are those of the flying loop; on the ground the loop is
+                # paced on purpose and the figures would say nothing about the controller.
+                missed = self.stats.add(age, t1 - t0, t2 - t1) if self._phase in AIRBORNE else False
                 if self.log is not None:
                     self.log.record_step(t_v, state, ref, info, age, t1 - t0, t2 - t1, missed,
                                          self._phase.value)
@@ -393,10 +446,10 @@ class Flight:
         deadline = time.monotonic() + self.fc.arm_timeout_s
         while True:
             res = self.link.arm(True, retries=1)
-            if res.ok or time.monotonic() >= deadline or (
+            if res.ok or time.monotonic() >= deadline or self._finished.is_set() or (
                     res.result is not None and res.result != ACK_TEMPORARILY_REJECTED):
                 return res
-            time.sleep(0.5)
+            self._finished.wait(0.5)
 
     def _refused(self, res: CommandResult, doing: str) -> None:
         st = self.link.status()
@@ -479,10 +532,14 @@ class Flight:
                         f"the vehicle is now in {st.mode.name}, {'armed' if st.armed else 'disarmed'} "
                         f"during {ph.value}; not fighting it: stopped commanding")
 
-    def _start_landing(self, from_ned_m: np.ndarray, t_v: float) -> None:
+    def _start_landing(self, from_ned_m: np.ndarray, t_v: float, brake: Brake | None = None) -> None:
         ground = float(self._home.position_ned_m[2]) + LAND_BELOW_GROUND_M
-        self._land_traj = traj_mod.land(from_ned_m, ground, self.fc.land_speed_m_s,
-                                        float(self._trajectory.sample(0.0).yaw_rad))
+        yaw = float(self._trajectory.sample(0.0).yaw_rad)
+        if brake is not None:
+            stop = brake.sample(brake.duration_s).position_ned_m
+            self._land_traj = Then(brake, traj_mod.land(stop, ground, self.fc.land_speed_m_s, yaw))
+        else:
+            self._land_traj = traj_mod.land(from_ned_m, ground, self.fc.land_speed_m_s, yaw)
         self._touch_t = None
         self._enter(Phase.LAND, t_v)
         self._say("land", "landing")
@@ -505,9 +562,10 @@ class Flight:
         ph = self._phase
         if ph in (Phase.TAKEOFF, Phase.TRACK):
             self._say("interrupt", "interrupted: landing here (Ctrl-C again to stop at once)")
-            p = s.state.position_ned_m.copy()
-            self._trajectory_yaw = s.state.euler_rad[2]
-            self._start_landing(p, s.vehicle_time_s)
+            # Stop from where the reference is going (not dead on the spot), then descend.
+            ref = self._reference(s.vehicle_time_s)
+            brake = Brake(ref.position_ned_m, ref.velocity_ned_m_s, ref.yaw_rad)
+            self._start_landing(ref.position_ned_m, s.vehicle_time_s, brake)
         elif ph in (Phase.PRESTREAM, Phase.ARM, Phase.OFFBOARD):
             raise _Stop(ExitReason.INTERRUPTED, "interrupted before take-off")
         # land, touchdown, disarm: already on the way down
@@ -527,8 +585,10 @@ class Flight:
         armed = st is not None and st.armed
         if ph in AIRBORNE or (ph in (Phase.TOUCHDOWN, Phase.DISARM) and armed):
             action = self.fc.failsafe if ph in AIRBORNE else "land"
+            # A silent vehicle gets one try: it may be gone, and its own failsafe acts anyway.
+            tries = 1 if stop.reason in (ExitReason.STALE_STATE, ExitReason.VEHICLE_LOST) else 2
             try:
-                res = link.land() if action == "land" else link.hold()
+                res = link.land(tries) if action == "land" else link.hold(tries)
             except LinkError as e:
                 res = None
                 self.result.failsafe_action = f"{action}: {e}"

@@ -10,11 +10,12 @@ One flight writes one directory:
   command, wire setpoint, saturation flags, state age and compute time. The header names every
   column with its unit (``x_m``, ``phi_rad``, ``cmd_T_n``, ``compute_us``...). x, y, z are
   north, east, down (world NED); err_x/err_y are in the heading frame (see offboard.controller).
-- ``events.csv``: ``t_s,kind,message`` lines (mode changes, failsafes, why the flight ended).
+- ``events.csv``: ``t_s,kind,message`` rows, CSV-quoted (mode changes, failsafes, the result).
 - ``flight.json``: what flew (mode, design, limits, vehicle), written atomically at open.
 
-Files are flushed and fsync'ed at least every :data:`FLUSH_INTERVAL_S` (events at once), so a
-``kill -9`` loses at most that much; :func:`read_log` skips a torn last line.
+A background thread flushes and fsyncs every file each :data:`FLUSH_INTERVAL_S` (events at
+once), so a ``kill -9`` loses at most that much, even when the loop has stalled, and the control
+loop itself never waits on the disk; :func:`read_log` skips a torn last line.
 """
 from __future__ import annotations
 
@@ -46,7 +47,7 @@ STATE_COLUMNS = ("x_m", "y_m", "z_m", "phi_rad", "theta_rad", "psi_rad", "vx_m_s
                  "p_rad_s", "q_rad_s", "r_rad_s")
 REF_COLUMNS = ("ref_x_m", "ref_y_m", "ref_z_m", "ref_vx_m_s", "ref_vy_m_s", "ref_vz_m_s",
                "ref_ax_m_s2", "ref_ay_m_s2", "ref_az_m_s2", "ref_psi_rad", "ref_r_rad_s")
-FF_COLUMNS = ("ff_thrust_n", "ff_phi_rad", "ff_theta_rad")
+FF_COLUMNS = ("ff_thrust_n", "ff_phi_rad", "ff_theta_rad", "ff_p_rad_s", "ff_q_rad_s", "ff_r_rad_s")
 FLAG_COLUMNS = ("sat_thrust", "sat_attitude", "err_clamped", "integrating")
 TIMING_COLUMNS = ("state_age_s", "compute_us", "send_us", "deadline_miss")
 
@@ -98,12 +99,14 @@ class FlightLog:
         self._tlog = open(self.directory / TLOG_NAME, "wb")
         self._csv = open(self.directory / CSV_NAME, "w", encoding="utf-8", newline="")
         self._events = open(self.directory / EVENTS_NAME, "w", encoding="utf-8", newline="")
-        self._events.write("t_s,kind,message\n")
+        # csv quoting keeps commas and newlines of messages (JSON results) intact.
+        self._events_csv = csv.writer(self._events, lineterminator="\n")
+        self._events_csv.writerow(("t_s", "kind", "message"))
         self._events.flush()
         self._columns: tuple[str, ...] | None = None
         self._fmt = ""
-        self._last_flush = time.monotonic()
         self._closed = False
+        self._stop = threading.Event()
         self.frames_logged = 0
         self.steps_logged = 0
         self.dropped_after_close = 0
@@ -114,6 +117,10 @@ class FlightLog:
         write_atomic(self.directory / META_NAME, json.dumps(self.meta, indent=2, default=str) + "\n")
         if controller is not None:
             self._start_csv(controller.error_names, controller.command_names, controller.mode)
+        # A flusher thread, so the control loop never waits on fsync and a stalled loop still
+        # leaves what it logged on disk.
+        self._flusher = threading.Thread(target=self._flush_periodically, name="flightlog-flush", daemon=True)
+        self._flusher.start()
 
     # --- writing -------------------------------------------------------------------------------
 
@@ -137,7 +144,6 @@ class FlightLog:
                 return
             self._tlog.write(rec)
             self.frames_logged += 1
-            self._maybe_flush()
 
     def record_step(self, t_s: float, state: VehicleState, ref: Reference, info: StepInfo, state_age_s: float,
                     compute_s: float, send_s: float = math.nan, deadline_missed: bool = False,
@@ -150,7 +156,7 @@ class FlightLog:
         rp, rv, ra = ref.position_ned_m, ref.velocity_ned_m_s, ref.accel_ned_m_s2
         values = [p[0], p[1], p[2], phi, theta, psi, v[0], v[1], v[2], w[0], w[1], w[2],
                   rp[0], rp[1], rp[2], rv[0], rv[1], rv[2], ra[0], ra[1], ra[2], ref.yaw_rad, ref.yaw_rate_rad_s,
-                  info.thrust_ff_n, info.phi_ref_rad, info.theta_ref_rad]
+                  info.thrust_ff_n, info.phi_ref_rad, info.theta_ref_rad, *info.rates_ff_rad_s]
         values.extend(info.error.tolist())
         values.extend(info.command.tolist())
         values.extend(info.setpoint)
@@ -171,44 +177,53 @@ class FlightLog:
                                  f"{self._n_err}/{self._n_cmd}/{self._n_sp})")
             self._csv.write(self._fmt % (t_s, phase, *[float(x) for x in values]))
             self.steps_logged += 1
-            self._maybe_flush()
 
     def record_event(self, t_s: float, kind: str, message: str = "") -> None:
         """Log an event (``kind`` one word: mode, armed, failsafe, exit...); flushed at once."""
-        line = f"{t_s:.6f},{_clean(kind)},{_clean(message)}\n"
         with self._lock:
             if self._closed:
                 self.dropped_after_close += 1
                 return
-            self._events.write(line)
-            self._flush_all()
+            self._events_csv.writerow((f"{t_s:.6f}", _clean(kind), str(message).replace("\r", " ")))
+        self.flush()
 
-    def _maybe_flush(self) -> None:
-        now = time.monotonic()
-        if now - self._last_flush >= self.flush_interval_s:
-            self._flush_all()
-            self._last_flush = now
-
-    def _flush_all(self) -> None:
-        for f in (self._tlog, self._csv, self._events):
-            f.flush()
-            os.fsync(f.fileno())
+    def _flush_periodically(self) -> None:
+        while not self._stop.wait(self.flush_interval_s):
+            try:
+                self.flush()
+            except (OSError, ValueError):      # a full disk must not kill the flight
+                pass
 
     def flush(self) -> None:
-        """Flush and fsync every file now."""
+        """Hand every file's buffer to the OS, then fsync them (outside the lock, so writers in
+        other threads wait only for the copy, not for the disk)."""
         with self._lock:
-            if not self._closed:
-                self._flush_all()
-                self._last_flush = time.monotonic()
+            if self._closed:
+                return
+            files = (self._tlog, self._csv, self._events)
+            for f in files:
+                f.flush()
+            fds = [os.dup(f.fileno()) for f in files]
+        try:
+            for fd in fds:
+                os.fsync(fd)
+        finally:
+            for fd in fds:
+                os.close(fd)
 
     def close(self) -> None:
-        """Flush, fsync and close every file (idempotent)."""
+        """Stop the flusher, flush, fsync and close every file (idempotent)."""
+        self._stop.set()
+        if self._flusher is not threading.current_thread():
+            self._flusher.join(timeout=5.0)
         with self._lock:
             if self._closed:
                 return
             self._closed = True
             try:
-                self._flush_all()
+                for f in (self._tlog, self._csv, self._events):
+                    f.flush()
+                    os.fsync(f.fileno())
             finally:
                 for f in (self._tlog, self._csv, self._events):
                     f.close()
@@ -281,6 +296,10 @@ def read_log(directory: str | Path) -> LogData:
     if not rows:
         raise ValueError(f"{path}: empty (the flight made no control step)")
     header, body = rows[0], rows[1:]
+    missing = [n for n in ("t_s", "phase") + STATE_COLUMNS + REF_COLUMNS + FF_COLUMNS + FLAG_COLUMNS
+               + TIMING_COLUMNS if n not in header]
+    if missing:
+        raise ValueError(f"{path}: not a controller log of this version (missing columns {', '.join(missing)})")
     good, torn = [], 0
     for r in body:
         if len(r) == len(header):

@@ -58,7 +58,8 @@ class LoopStats:
     compute_s: list[float] = field(default_factory=list)
     send_s: list[float] = field(default_factory=list)
     latency_s: list[float] = field(default_factory=list)   # state arrival -> setpoint sent
-    deadline_misses: int = 0
+    deadline_misses: int = 0          # steps whose compute + send took longer than one period
+    late_ticks: int = 0               # timer ticks the loop woke up too late for (skipped)
     skipped_no_fresh_state: int = 0
 
     def add(self, state_age_s: float, compute_s: float, send_s: float) -> bool:
@@ -80,6 +81,6 @@ class LoopStats:
             "state_age_ms_p50": pct(self.state_age_s, 50), "state_age_ms_p99": pct(self.state_age_s, 99),
             "compute_ms_p50": pct(self.compute_s, 50), "compute_ms_p99": pct(self.compute_s, 99),
             "send_ms_p99": pct(self.send_s, 99),
-            "deadline_misses": self.deadline_misses,
+            "deadline_misses": self.deadline_misses, "late_ticks": self.late_ticks,
             "skipped_no_fresh_state": self.skipped_no_fresh_state,
         }

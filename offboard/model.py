@@ -99,6 +99,26 @@ class Mixer:
                 return math.inf, -math.inf
         return lo, hi
 
+    def _largest_fitting_scale(self, b: np.ndarray, d: np.ndarray) -> float:
+        """Largest alpha in [0, 1] for which some shift s puts alpha b + s d inside [0, u_max].
+
+        With every d_i > 0 (collective raises every rotor) and c_i = b_i / d_i, a shift exists
+        iff alpha (c_j - c_i) <= u_max / d_j for all pairs, which gives alpha in closed form.
+        Other geometries fall back to bisection on the (monotone) feasibility.
+        """
+        if np.all(d > 1e-12):
+            c = b / d
+            gap = c[:, None] - c[None, :]                   # c_j - c_i, indexed [j, i]
+            with np.errstate(divide="ignore"):
+                bounds = np.where(gap > 0, self.u_max / (d[:, None] * gap), np.inf)
+            return float(min(1.0, bounds.min()))
+        a_lo, a_hi = 0.0, 1.0
+        for _ in range(40):
+            a = 0.5 * (a_lo + a_hi)
+            lo, hi = self._shift_interval(a * b, d)
+            a_lo, a_hi = (a, a_hi) if lo <= hi else (a_lo, a)
+        return a_lo
+
     def mix(self, wrench: np.ndarray) -> np.ndarray:
         """Rotor thrusts (N) in [0, u_max] for the wrench [T, Mx, My, Mz]."""
         P = self.G_pinv
@@ -107,17 +127,8 @@ class Mixer:
         u_yaw = P[:, 3] * wrench[3]
         lo, hi = self._shift_interval(u_rp, t_dir)
         if lo > hi:
-            # Roll/pitch alone do not fit: scale them down to the largest that does (bisection on
-            # a monotone feasibility), with collective at the middle of what is left.
-            a_lo, a_hi = 0.0, 1.0
-            for _ in range(40):
-                a = 0.5 * (a_lo + a_hi)
-                l2, h2 = self._shift_interval(a * u_rp, t_dir)
-                if l2 <= h2:
-                    a_lo = a
-                else:
-                    a_hi = a
-            u_rp = a_lo * u_rp
+            # Roll/pitch alone do not fit: scale them by the largest alpha that does.
+            u_rp = self._largest_fitting_scale(u_rp, t_dir) * u_rp
             lo, hi = self._shift_interval(u_rp, t_dir)
         thrust = min(max(wrench[0], lo), hi)
         u = u_rp + thrust * t_dir

@@ -2,9 +2,10 @@
 
 Every trajectory is sampled at time ``t_s`` (s since the trajectory started) and returns a
 :class:`Reference` in the world NED frame: position (m), velocity (m/s), acceleration (m/s^2),
-yaw (rad) and yaw rate (rad/s). Velocity and acceleration are analytic (no finite differences),
-and continuous everywhere: moving trajectories ramp their speed in and out with a quintic
-smooth step, so the feedforward the acceleration implies (thrust and tilt) never jumps.
+jerk (m/s^3), yaw (rad) and yaw rate (rad/s). The derivatives are analytic (no finite
+differences); velocity and acceleration are continuous everywhere: moving trajectories ramp
+their speed in and out with a quintic smooth step, so the feedforward the acceleration implies
+(thrust and tilt) never jumps, and the jerk gives the tilt rate to feed forward.
 
 Before ``t = 0`` a trajectory holds its first point, after ``duration_s`` its last one, at rest.
 
@@ -18,7 +19,7 @@ import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 
@@ -44,6 +45,7 @@ class Reference:
     accel_ned_m_s2: np.ndarray          # (3,)
     yaw_rad: float
     yaw_rate_rad_s: float = 0.0
+    jerk_ned_m_s3: np.ndarray | None = None   # (3,) or None for zero: gives the feedforward tilt rate
 
 
 class Trajectory(Protocol):
@@ -78,6 +80,13 @@ def smoothstep_d2(u: float) -> float:
     if u <= 0.0 or u >= 1.0:
         return 0.0
     return u * (60.0 + u * (-180.0 + 120.0 * u))
+
+
+def smoothstep_d3(u: float) -> float:
+    """d3s/du3 = 60 - 360u + 360u^2."""
+    if u <= 0.0 or u >= 1.0:
+        return 0.0
+    return 60.0 + u * (-360.0 + 360.0 * u)
 
 
 def smoothstep_integral(u: float) -> float:
@@ -132,22 +141,23 @@ class PhaseProfile:
     def duration_s(self) -> float:
         return 2.0 * self.ramp_s + self.cruise_s
 
-    def at(self, t_s: float) -> tuple[float, float, float]:
-        """(theta rad, dtheta/dt rad/s, d2theta/dt2 rad/s^2)."""
+    def at(self, t_s: float) -> tuple[float, float, float, float]:
+        """(theta rad, dtheta/dt rad/s, d2theta/dt2 rad/s^2, d3theta/dt3 rad/s^3)."""
         w, tr = self.rate_rad_s, self.ramp_s
         end = self.duration_s
         if t_s <= 0.0:
-            return 0.0, 0.0, 0.0
+            return 0.0, 0.0, 0.0, 0.0
         if t_s >= end:
-            return self.total_rad, 0.0, 0.0
+            return self.total_rad, 0.0, 0.0, 0.0
         if t_s < tr:
             u = t_s / tr
-            return w * tr * smoothstep_integral(u), w * smoothstep(u), w * smoothstep_d1(u) / tr
+            return (w * tr * smoothstep_integral(u), w * smoothstep(u), w * smoothstep_d1(u) / tr,
+                    w * smoothstep_d2(u) / (tr * tr))
         if t_s <= tr + self.cruise_s:
-            return 0.5 * w * tr + w * (t_s - tr), w, 0.0
+            return 0.5 * w * tr + w * (t_s - tr), w, 0.0, 0.0
         u = (end - t_s) / tr
         return (self.total_rad - w * tr * smoothstep_integral(u), w * smoothstep(u),
-                -w * smoothstep_d1(u) / tr)
+                -w * smoothstep_d1(u) / tr, w * smoothstep_d2(u) / (tr * tr))
 
 
 class _PhaseCurve:
@@ -159,18 +169,22 @@ class _PhaseCurve:
         self.yaw_rad = wrap_pi(float(yaw_rad))
         self.duration_s = profile.duration_s
 
-    def _shape(self, theta: float) -> tuple[float, float, float, float, float, float]:
-        """(n, e, dn/dtheta, de/dtheta, d2n/dtheta2, d2e/dtheta2) relative to the center."""
+    def _shape(self, theta: float) -> tuple[float, ...]:
+        """(n, e, dn, de, d2n, d2e, d3n, d3e): position relative to the center and its
+        derivatives with respect to theta."""
         raise NotImplementedError
 
     def sample(self, t_s: float) -> Reference:
-        th, thd, thdd = self.profile.at(t_s)
-        n, e, dn, de, ddn, dde = self._shape(th)
+        th, w1, w2, w3 = self.profile.at(t_s)
+        n, e, dn, de, ddn, dde, d3n, d3e = self._shape(th)
         c = self.center_ned_m
         pos = np.array([c[0] + n, c[1] + e, c[2]])
-        vel = np.array([dn * thd, de * thd, 0.0])
-        acc = np.array([ddn * thd * thd + dn * thdd, dde * thd * thd + de * thdd, 0.0])
-        return Reference(pos, vel, acc, self.yaw_rad, 0.0)
+        vel = np.array([dn * w1, de * w1, 0.0])
+        acc = np.array([ddn * w1 * w1 + dn * w2, dde * w1 * w1 + de * w2, 0.0])
+        # Chain rule on p(theta(t)): p3 w1^3 + 3 p2 w1 w2 + p1 w3.
+        jerk = np.array([d3n * w1 ** 3 + 3 * ddn * w1 * w2 + dn * w3,
+                         d3e * w1 ** 3 + 3 * dde * w1 * w2 + de * w3, 0.0])
+        return Reference(pos, vel, acc, self.yaw_rad, 0.0, jerk)
 
 
 class Circle(_PhaseCurve):
@@ -196,7 +210,7 @@ class Circle(_PhaseCurve):
         a = theta + self.start_phase_rad
         r = self.radius_m
         c, s = math.cos(a), math.sin(a)
-        return r * c, r * s, -r * s, r * c, -r * c, -r * s
+        return r * c, r * s, -r * s, r * c, -r * c, -r * s, r * s, -r * c
 
 
 class Figure8(_PhaseCurve):
@@ -224,7 +238,7 @@ class Figure8(_PhaseCurve):
         a, b = self.a_m, self.b_m
         s1, c1 = math.sin(theta), math.cos(theta)
         s2, c2 = math.sin(2 * theta), math.cos(2 * theta)
-        return a * s1, b * s2, a * c1, 2 * b * c2, -a * s1, -4 * b * s2
+        return a * s1, b * s2, a * c1, 2 * b * c2, -a * s1, -4 * b * s2, -a * c1, -8 * b * c2
 
 
 def _phase_rate(speed_m_s: float | None, period_s: float | None, lever_m: float, what: str) -> float:
@@ -308,10 +322,11 @@ class Waypoints:
             return self._end
         seg = self.segments[max(0, bisect.bisect_right(self._starts, t_s) - 1)]
         u = (t_s - seg.t0_s) / seg.duration_s if seg.duration_s > 0 else 1.0
-        s, ds, dds = smoothstep(u), smoothstep_d1(u), smoothstep_d2(u)
+        s, ds, dds, d3s = smoothstep(u), smoothstep_d1(u), smoothstep_d2(u), smoothstep_d3(u)
         T = seg.duration_s
         return Reference(seg.p0 + seg.dp * s, seg.dp * (ds / T), seg.dp * (dds / (T * T)),
-                         wrap_pi(seg.yaw0_rad + seg.dyaw_rad * s), seg.dyaw_rad * ds / T)
+                         wrap_pi(seg.yaw0_rad + seg.dyaw_rad * s), seg.dyaw_rad * ds / T,
+                         seg.dp * (d3s / (T * T * T)))
 
 
 # --- waypoint files ------------------------------------------------------------------------------------
@@ -487,11 +502,6 @@ def land(from_ned_m: Sequence[float], ground_down_m: float, speed_m_s: float = 0
     """A smooth vertical descent from ``from_ned_m`` to down = ``ground_down_m``."""
     p = _vec3(from_ned_m, "from_ned_m")
     return Waypoints(p, [Waypoint((p[0], p[1], float(ground_down_m)), speed_m_s, yaw_rad)], start_yaw_rad=yaw_rad)
-
-
-def sampled(traj: Trajectory, t_s: np.ndarray, fn: Callable[[Reference], Any] | None = None) -> list[Any]:
-    """Sample ``traj`` at each time (a convenience for plots and tests)."""
-    return [fn(traj.sample(float(t))) if fn else traj.sample(float(t)) for t in t_s]
 
 
 def _vec3(v: Sequence[float], what: str) -> np.ndarray:

@@ -87,3 +87,17 @@ def test_yaw_is_cut_before_collective():
     out = mixer.G @ mixer.mix(w)
     assert out[0] == pytest.approx(w[0])           # collective kept
     assert 0 <= out[3] < 0.5                       # yaw reduced
+
+
+def test_closed_form_scale_equals_bisection():
+    mixer = Mixer.for_vehicle(vehicle("x"))
+    rng = np.random.default_rng(5)
+    d = mixer.G_pinv[:, 0]
+    for _ in range(200):
+        b = mixer.G_pinv[:, 1:3] @ rng.uniform(-20, 20, 2)
+        alpha = mixer._largest_fitting_scale(b, d)
+        lo, hi = mixer._shift_interval(alpha * b, d)
+        assert lo <= hi + 1e-9                                   # it fits
+        if alpha < 1:
+            lo, hi = mixer._shift_interval((alpha + 1e-6) * b, d)
+            assert lo > hi                                       # and no larger one does

@@ -9,7 +9,7 @@ import sys
 from ..config import ConfigError
 
 # Subcommand modules, in the order --help lists them.
-SUBCOMMANDS = ("tune",)
+SUBCOMMANDS = ("tune", "run", "demo", "plot", "keygen")
 
 
 def build_parser() -> argparse.ArgumentParser:

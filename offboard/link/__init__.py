@@ -81,7 +81,12 @@ class LinkCounters:
 
     def as_dict(self) -> dict:
         d = dict(self.__dict__)
-        d["by_type"] = dict(sorted(self.by_type.items()))
+        for _ in range(5):
+            try:   # the receive thread may add a message type meanwhile
+                d["by_type"] = dict(sorted(list(self.by_type.items())))
+                break
+            except RuntimeError:
+                continue
         return d
 
 
@@ -124,10 +129,10 @@ class Link(Protocol):
 
     def arm(self, arm: bool, force: bool = False, retries: int = 3) -> CommandResult: ...
 
-    def land(self) -> CommandResult:
+    def land(self, retries: int = 2) -> CommandResult:
         """Ask the vehicle to land by itself (AUTO.LAND)."""
 
-    def hold(self) -> CommandResult:
+    def hold(self, retries: int = 2) -> CommandResult:
         """Ask the vehicle to hold position by itself (AUTO.LOITER)."""
 
     def close(self) -> None: ...

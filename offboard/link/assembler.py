@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -146,13 +146,3 @@ class StateAssembler:
                     return None
                 self._cond.wait(left)
 
-
-def with_ages(sample: StateSample, now_s: float) -> StateSample:
-    """The same sample with ages recomputed at ``now_s`` (monotonic)."""
-    st = sample.state
-    att_t = st.time_s - 0.0  # time_s is the newest part; keep the stored gap between the parts
-    gap = st.attitude_age_s - st.position_age_s
-    newest_age = now_s - att_t
-    att_age = newest_age + max(gap, 0.0)
-    pos_age = newest_age + max(-gap, 0.0)
-    return replace(sample, state=replace(st, attitude_age_s=att_age, position_age_s=pos_age))

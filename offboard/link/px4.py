@@ -82,7 +82,8 @@ def refusal_hint(command: int, result: int | None) -> str:
     if command == CMD_COMPONENT_ARM_DISARM:
         if result == ACK_TEMPORARILY_REJECTED:
             return ("arming is temporarily rejected: the estimator may still be settling (PX4 needs "
-                    "about 3 s after boot) or offboard setpoints are not streaming yet")
+                    "about 3 s after boot) or offboard setpoints are not streaming yet (current PX4 "
+                    "ignores SET_ACTUATOR_CONTROL_TARGET: fly it with --mode rates or attitude)")
         return "arming refused: check pre-arm checks (health, calibration, safety switch) on the vehicle"
     if command == CMD_DO_SET_MODE:
         return ("mode change refused: OFFBOARD needs setpoints streaming faster than 2 Hz and a "

@@ -8,8 +8,6 @@ offboard-loss failsafe takes over).
 from __future__ import annotations
 
 import math
-import threading
-import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -17,15 +15,14 @@ from ..state import Setpoint
 from . import CommandResult, LinkCounters, StreamResult, VehicleStatus
 from .assembler import StateAssembler, StateSample
 from .encode import encode_setpoint
-from .px4 import (ACK_IN_PROGRESS, CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND,
+from .px4 import (CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND,
                   CMD_SET_MESSAGE_INTERVAL, FORCE_ARM_MAGIC, HOLD, LAND,
                   MODE_FLAG_CUSTOM_MODE_ENABLED, Px4Mode)
-from .transport import Transport
+from .transport import ACK_TIMEOUT_S, Commander, Transport
 
 STREAMS = (("ATTITUDE_QUATERNION", mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, None),
            ("LOCAL_POSITION_NED", mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, None),
            ("EXTENDED_SYS_STATE", mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0))
-ACK_TIMEOUT_S = 1.0
 
 
 class PymavlinkLink:
@@ -34,9 +31,7 @@ class PymavlinkLink:
     def __init__(self, url: str, on_frame=None, **transport_kwargs):
         self.transport = Transport(url, on_frame=on_frame, **transport_kwargs)
         self.assembler = StateAssembler()
-        self._acks: dict[int, int] = {}
-        self._ack_cond = threading.Condition()
-        self._confirmation = 0
+        self.commander = Commander(self.transport)
         self.transport.handlers.append(self._on_message)
 
     @property
@@ -76,11 +71,6 @@ class PymavlinkLink:
             a.odometry((msg.x, msg.y, msg.z), tuple(msg.q), (msg.vx, msg.vy, msg.vz),
                        (msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_usec / 1e6,
                        int(msg.child_frame_id))
-        elif t == "COMMAND_ACK":
-            self.transport.counters.acks_received += 1
-            with self._ack_cond:
-                self._acks[int(msg.command)] = int(msg.result)
-                self._ack_cond.notify_all()
 
     def latest(self) -> StateSample | None:
         return self.assembler.latest()
@@ -101,39 +91,7 @@ class PymavlinkLink:
 
     def command_long(self, command: int, params: tuple[float, ...], what: str = "",
                      retries: int = 3, timeout_s: float = ACK_TIMEOUT_S) -> CommandResult:
-        """Send COMMAND_LONG and wait for its ACK; resend (confirmation + 1) on silence or a
-        temporary rejection, up to ``retries`` attempts."""
-        tr = self.transport
-        p = list(params) + [0.0] * (7 - len(params))
-        result: int | None = None
-        for attempt in range(1, retries + 1):
-            with self._ack_cond:
-                self._acks.pop(command, None)
-            tr.send(mavlink.MAVLink_command_long_message(
-                tr.target_system or 1, tr.target_component or 1, command, attempt - 1, *p))
-            tr.counters.commands_sent += 1
-            result = self._wait_ack(command, timeout_s)
-            if result is not None and result not in (1,):
-                return CommandResult(command, result, attempt, what)
-            if result == 1 and attempt < retries:
-                time.sleep(min(0.5, timeout_s))
-        return CommandResult(command, result, retries, what)
-
-    def _wait_ack(self, command: int, timeout_s: float) -> int | None:
-        deadline = time.monotonic() + timeout_s
-        with self._ack_cond:
-            while True:
-                r = self._acks.get(command)
-                if r is not None and r != ACK_IN_PROGRESS:
-                    return r
-                if r == ACK_IN_PROGRESS:
-                    # the command is running: give it the full timeout again
-                    self._acks.pop(command, None)
-                    deadline = time.monotonic() + timeout_s
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._ack_cond.wait(left)
+        return self.commander.command_long(command, params, what, retries, timeout_s)
 
     def request_streams(self, rate_hz: float) -> list[StreamResult]:
         out = []
@@ -154,12 +112,13 @@ class PymavlinkLink:
                                  what=("force " if force else "") + ("arm" if arm else "disarm"),
                                  retries=retries)
 
-    def land(self) -> CommandResult:
-        r = self.set_mode(LAND, retries=2)
-        if r.ok:
+    def land(self, retries: int = 2) -> CommandResult:
+        r = self.set_mode(LAND, retries=retries)
+        if r.ok or r.result is None:
             return r
+        # Some stacks take NAV_LAND but not a mode change to AUTO.LAND.
         return self.command_long(CMD_NAV_LAND, (0, 0, 0, math.nan, math.nan, math.nan, math.nan),
-                                 what="land (NAV_LAND)", retries=2)
+                                 what="land (NAV_LAND)", retries=retries)
 
-    def hold(self) -> CommandResult:
-        return self.set_mode(HOLD, retries=2)
+    def hold(self, retries: int = 2) -> CommandResult:
+        return self.set_mode(HOLD, retries=retries)

@@ -15,9 +15,10 @@ os.environ.setdefault("MAVLINK20", "1")   # our frames are MAVLink 2 from the fi
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from . import FrameSink, LinkCounters, LinkError, NoHeartbeatError, VehicleStatus, normalize_url  # noqa: E402
+from . import CommandResult, FrameSink, LinkCounters, LinkError, NoHeartbeatError, VehicleStatus, normalize_url  # noqa: E402
 from .px4 import (MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER,  # noqa: E402
-                  MAV_TYPE_ONBOARD_CONTROLLER, MODE_FLAG_SAFETY_ARMED, Px4Mode)
+                  MAV_TYPE_ONBOARD_CONTROLLER, MODE_FLAG_SAFETY_ARMED, Px4Mode,
+                  ACK_IN_PROGRESS, ACK_TEMPORARILY_REJECTED)
 
 # HEARTBEAT types that are not a vehicle: GCS, onboard controller, gimbal, ADSB, camera...
 NOT_A_VEHICLE_TYPES = frozenset({6, 18, 26, 27, 30, 31})
@@ -97,6 +98,8 @@ class Transport:
 
     def write_raw(self, buf: bytes, msg_type: str = "RAW") -> None:
         """Send bytes another MAVLink stack packed (MAVSDK), logging them like our own."""
+        if self._conn is None or self._stop.is_set():
+            return
         with self._send_lock:
             self._conn.write(buf)
         self._count_tx(msg_type, buf)
@@ -208,3 +211,60 @@ class Transport:
             armed=bool(hb.base_mode & MODE_FLAG_SAFETY_ARMED), system_status=int(hb.system_status),
             heartbeat_age_s=time.monotonic() - t, landed_state=self._landed_state,
             last_text=self._last_text)
+
+
+ACK_TIMEOUT_S = 1.0
+
+
+class Commander:
+    """COMMAND_LONG with COMMAND_ACK over a :class:`Transport` (its own receive handler)."""
+
+    def __init__(self, transport: Transport):
+        self.transport = transport
+        self._acks: dict[int, int] = {}
+        self._ack_cond = threading.Condition()
+        transport.handlers.append(self._on_message)
+
+    def _on_message(self, msg) -> None:
+        if msg.get_type() == "COMMAND_ACK" and self.transport.from_vehicle(msg):
+            self.transport.counters.acks_received += 1
+            with self._ack_cond:
+                self._acks[int(msg.command)] = int(msg.result)
+                self._ack_cond.notify_all()
+
+    def command_long(self, command: int, params: tuple[float, ...], what: str = "",
+                     retries: int = 3, timeout_s: float = ACK_TIMEOUT_S) -> CommandResult:
+        """Send COMMAND_LONG and wait for its ACK; resend (confirmation + 1) on silence or a
+        temporary rejection, up to ``retries`` attempts."""
+        tr = self.transport
+        p = list(params) + [0.0] * (7 - len(params))
+        result: int | None = None
+        for attempt in range(1, retries + 1):
+            with self._ack_cond:
+                self._acks.pop(command, None)
+            tr.send(mavlink.MAVLink_command_long_message(
+                tr.target_system or 1, tr.target_component or 1, command, attempt - 1, *p))
+            tr.counters.commands_sent += 1
+            result = self._wait_ack(command, timeout_s)
+            if result is not None and result != ACK_TEMPORARILY_REJECTED:
+                return CommandResult(command, result, attempt, what)
+            if result == ACK_TEMPORARILY_REJECTED and attempt < retries:
+                time.sleep(min(0.5, timeout_s))
+        return CommandResult(command, result, retries, what)
+
+    def _wait_ack(self, command: int, timeout_s: float) -> int | None:
+        deadline = time.monotonic() + timeout_s
+        with self._ack_cond:
+            while True:
+                r = self._acks.get(command)
+                if r is not None and r != ACK_IN_PROGRESS:
+                    return r
+                if r == ACK_IN_PROGRESS:
+                    # the command is running: give it the full timeout again
+                    self._acks.pop(command, None)
+                    deadline = time.monotonic() + timeout_s
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._ack_cond.wait(left)
+

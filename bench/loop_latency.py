@@ -1,0 +1,240 @@
+"""Loop latency: from the vehicle sending a state to it receiving the setpoint computed from it.
+
+On loopback, against the bench vehicle (bench/vehicle.py: ATTITUDE_QUATERNION +
+LOCAL_POSITION_NED at the rate, one thread, timestamps on its own clock), for:
+
+- ``floor``: a bare pymavlink echo (bench/echo_floor.py): decode the state, encode a fixed setpoint;
+- ``offboard``: ``offboard run --mode rates --sync state`` (pymavlink link, the real controller,
+  the flight sequence and its logs), setpoints taken while armed in OFFBOARD;
+- ``offboard-mavsdk``: the same with ``--link mavsdk``;
+- ``mavsdk-echo``: a plain MAVSDK-Python script doing the echo (bench/mavsdk_echo.py).
+
+Matching: the floor and ``offboard`` echo the state's time_boot_ms in SET_ATTITUDE_TARGET. MAVSDK
+stamps its own: the MAVSDK echo computes its thrust from the altitude, in which the vehicle
+encodes a tag of the state (exact match); for ``offboard-mavsdk`` each setpoint is matched to the
+latest state sent before it (the first setpoint after each state; later ones count as re-sends),
+which credits a setpoint later than one period to a newer state: an optimistic figure.
+
+    python -m bench.loop_latency                  # 100, 250, 500, 1000 Hz, 3 runs of 8 s each
+    python -m bench.loop_latency --rates 1000 --runs 5 --duration 10
+    python -m bench.loop_latency --smoke
+"""
+from __future__ import annotations
+
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import tomlkit
+
+from .common import RESULTS_DIR, parser, summarize, table, write_result
+from .vehicle import BenchVehicle, match_by_stamp, match_by_tag, match_latest_before, states_in_window
+
+ROOT = Path(__file__).resolve().parent.parent
+BASE_CONFIG = ROOT / "configs" / "x500.toml"
+CONTENDERS = ("floor", "offboard", "offboard-mavsdk", "mavsdk-echo")
+RATES_HZ = (100.0, 250.0, 500.0, 1000.0)
+START_TIMEOUT_S = 40.0
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bench_config(directory: Path) -> Path:
+    """x500 with a [flight] table for a vehicle that sits still: hover for an hour, and an
+    altitude band that tolerates staying on the ground, so the loop runs the controller for as
+    long as the benchmark wants."""
+    doc = tomlkit.parse(BASE_CONFIG.read_text())
+    fl = doc["flight"]
+    fl["trajectory"] = "hover"
+    fl["pre_stream_s"] = 0.2
+    fl["settle_s"] = 0.5
+    fl["altitude_band_m"] = [-1.0, 10.0]
+    fl["trajectory_options"]["hover"] = {"duration_s": 3600.0}
+    path = directory / "bench_x500.toml"
+    path.write_text(tomlkit.dumps(doc))
+    return path
+
+
+def contender_argv(name: str, port: int, rate_hz: float, config: Path, log_dir: Path) -> list[str]:
+    py = sys.executable
+    if name == "floor":
+        return [py, "-m", "bench.echo_floor", str(port)]
+    if name == "mavsdk-echo":
+        return [py, "-m", "bench.mavsdk_echo", str(port)]
+    argv = [py, "-m", "offboard", "run", "--config", str(config), "--connect", f"udpin:127.0.0.1:{port}",
+            "--mode", "rates", "--sync", "state", "--rate-hz", f"{rate_hz:g}", "--trajectory", "hover",
+            "--log-dir", str(log_dir)]
+    if name == "offboard-mavsdk":
+        argv += ["--link", "mavsdk"]
+    return argv
+
+
+def engaged_only(name: str) -> bool:
+    return name != "floor"
+
+
+def matcher(name: str):
+    if name in ("floor", "offboard"):
+        return match_by_stamp
+    return match_by_tag if name == "mavsdk-echo" else match_latest_before
+
+
+def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workdir: Path) -> dict:
+    """One contender at one rate: start it, serve the state, measure, stop it."""
+    port = free_udp_port()
+    log_dir = workdir / f"log-{name}-{rate_hz:g}-{time.monotonic_ns()}"
+    err_path = workdir / f"{name}.stderr"
+    config = workdir / "bench_x500.toml"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen(contender_argv(name, port, rate_hz, config, log_dir), cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=err)
+    veh = BenchVehicle(port, rate_hz)
+    t_start = time.perf_counter_ns()
+    window: dict[str, int] = {}
+
+    def until(rec, now_ns: int) -> bool:
+        if "from" not in window:
+            ready = rec.engaged_t_ns if engaged_only(name) else rec.first_sp_t_ns
+            if ready is not None:
+                window["from"] = ready + int(warmup_s * 1e9)
+                window["to"] = window["from"] + int(duration_s * 1e9)
+            elif now_ns - t_start > START_TIMEOUT_S * 1e9 or proc.poll() is not None:
+                return True
+            return False
+        return now_ns >= window["to"]
+
+    try:
+        veh.run(until)
+    finally:
+        veh.close()
+        proc.kill()
+        proc.wait(10)
+    if "from" not in window:
+        tail = err_path.read_text()[-1500:]
+        raise RuntimeError(f"{name} at {rate_hz:g} Hz never {'engaged' if engaged_only(name) else 'answered'} "
+                           f"(exit {proc.returncode}); its stderr ends:\n{tail}")
+    rec = veh.rec
+    lat, other = matcher(name)(rec, window["from"], engaged_only(name))
+    n_states = states_in_window(rec, window["from"])
+    out = {"contender": name, "rate_hz": rate_hz, "states": n_states, "answered": len(lat),
+           "unanswered": max(0, n_states - len(lat)),
+           ("resends" if matcher(name) is match_latest_before else "unmatched"): other,
+           "vehicle_late_ticks": rec.late_ticks, "latency_us": summarize(lat), "_samples": lat}
+    if name in ("offboard", "mavsdk-echo"):
+        # The echo match and the latest-state match must agree when the echo is right.
+        alt, _ = match_latest_before(rec, window["from"], True)
+        out["latest_before_p50_us"] = float(np.median(alt)) if alt else None
+    return out
+
+
+def pooled(runs: list[dict]) -> dict:
+    """All samples of a contender at a rate, with the spread of each run's p50 and p99."""
+    samples = [x for r in runs for x in r["_samples"]]
+    p50s = [r["latency_us"]["p50"] for r in runs if r["latency_us"]["n"]]
+    p99s = [r["latency_us"]["p99"] for r in runs if r["latency_us"]["n"]]
+    s = summarize(samples)
+    return {"contender": runs[0]["contender"], "rate_hz": runs[0]["rate_hz"], "runs": len(runs),
+            "latency_us": s, "run_p50_us": {"min": min(p50s), "max": max(p50s), "median": float(np.median(p50s))},
+            "run_p99_us": {"min": min(p99s), "max": max(p99s), "median": float(np.median(p99s))},
+            "answered_fraction": sum(r["answered"] for r in runs) / max(1, sum(r["states"] for r in runs)),
+            "per_run": [{k: v for k, v in r.items() if k != "_samples"} for r in runs]}
+
+
+def plot(samples: dict[str, list[float]], rate_hz: float, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name, xs in samples.items():
+        if not xs:
+            continue
+        a = np.sort(np.asarray(xs))
+        ax.plot(a, 1.0 - np.arange(a.size) / a.size, label=f"{name} (p50 {np.median(a):.0f} µs)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("state sent → setpoint received (µs), loopback")
+    ax.set_ylabel("fraction of steps slower")
+    ax.set_title(f"Loop latency at {rate_hz:g} Hz (complementary CDF)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = parser(__doc__)
+    p.add_argument("--rates", type=float, nargs="+", default=list(RATES_HZ), metavar="HZ")
+    p.add_argument("--runs", type=int, default=3, help="runs per contender and rate (default 3)")
+    p.add_argument("--duration", type=float, default=8.0, help="measured seconds per run (default 8)")
+    p.add_argument("--warmup", type=float, default=1.0, help="seconds ignored after engaging (default 1)")
+    p.add_argument("--contenders", nargs="+", choices=CONTENDERS, default=list(CONTENDERS))
+    p.add_argument("--plot", type=Path, default=None, help=f"PNG (default {RESULTS_DIR}/latency.png)")
+    args = p.parse_args(argv)
+    if args.smoke:
+        args.rates, args.runs, args.duration, args.warmup = [1000.0], 1, 0.5, 0.3
+    workdir = Path(tempfile.mkdtemp(prefix="bench-latency-"))
+    try:
+        bench_config(workdir)
+        rows, plot_samples = [], {}
+        for rate in args.rates:
+            runs: dict[str, list[dict]] = {c: [] for c in args.contenders}
+            for _ in range(args.runs):        # interleaved, so drift in the machine hits all alike
+                for c in args.contenders:
+                    runs[c].append(run_one(c, rate, args.duration, args.warmup, workdir))
+            for c in args.contenders:
+                rows.append(pooled(runs[c]))
+                if rate == max(args.rates):
+                    plot_samples[c] = [x for r in runs[c] for x in r["_samples"]]
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+    by = {(r["rate_hz"], r["contender"]): r for r in rows}
+    for r in rows:
+        ref = by.get((r["rate_hz"], "mavsdk-echo"))
+        ours = r["latency_us"]
+        if ref and ours["n"] and ref["latency_us"]["n"]:
+            r["mavsdk_echo_over_this_p50"] = ref["latency_us"]["p50"] / ours["p50"]
+            r["mavsdk_echo_over_this_p99"] = ref["latency_us"]["p99"] / ours["p99"]
+    flat = [{"rate": r["rate_hz"], "contender": r["contender"], "n": r["latency_us"]["n"],
+             "p50": r["latency_us"]["p50"], "p99": r["latency_us"]["p99"], "p99_9": r["latency_us"]["p99_9"],
+             "max": r["latency_us"]["max"], "spread": f"{r['run_p50_us']['min']:.0f}-{r['run_p50_us']['max']:.0f}",
+             "x50": r.get("mavsdk_echo_over_this_p50"), "x99": r.get("mavsdk_echo_over_this_p99"),
+             "ans": r["answered_fraction"]} for r in rows]
+    print(table(flat, [("rate", "Hz", "g"), ("contender", "contender", "s"), ("n", "n", "d"),
+                       ("p50", "p50 µs", ".0f"), ("p99", "p99 µs", ".0f"), ("p99_9", "p99.9 µs", ".0f"),
+                       ("max", "max µs", ".0f"), ("spread", "run p50 range", "s"),
+                       ("x50", "MAVSDK/this p50", ".1f"), ("x99", "MAVSDK/this p99", ".1f"),
+                       ("ans", "answered", ".3f")]))
+    result = {"vehicle": "bench/vehicle.py (one thread, select; ATTITUDE_QUATERNION + LOCAL_POSITION_NED "
+                         "per tick; t0 = after the sendto of LOCAL_POSITION_NED, t1 = recvfrom of the setpoint)",
+              "matching": {"floor": "time_boot_ms echo", "offboard": "time_boot_ms echo",
+                           "offboard-mavsdk": "latest state sent before the setpoint (optimistic: a setpoint "
+                                              "later than one period is credited to a newer state)",
+                           "mavsdk-echo": "state tag carried in the altitude and echoed in the thrust"},
+              "offboard_command": "offboard run --mode rates --sync state --trajectory hover (bench config: "
+                                  "x500, still vehicle); setpoints while armed in OFFBOARD",
+              "runs": args.runs, "duration_s": args.duration, "warmup_s": args.warmup,
+              "smoke": args.smoke, "rows": rows}
+    path = write_result("loop_latency", result, args.out)
+    if plot_samples:
+        png = args.plot or (path.parent / "latency.png")
+        plot(plot_samples, max(args.rates), png)
+        print(f"wrote {png}")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

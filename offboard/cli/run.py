@@ -1,0 +1,193 @@
+"""`offboard run`: fly a vehicle from this computer over MAVLink, take-off to landing."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+from ..config import Config, ConfigError, load_config
+from ..envelope import MODES, FlightConfig
+
+DESCRIPTION = """\
+Connect to a vehicle (PX4 SITL, sim-bridge, a real flight controller), stream the state-feedback
+controller's setpoints from take-off to landing, and log everything.
+
+The sequence: wait for the vehicle's HEARTBEAT, request the state streams, stream idle setpoints
+for [flight] pre_stream_s, arm, switch to OFFBOARD, climb to the first reference, fly the
+trajectory on the vehicle's clock, land, disarm. On an envelope breach, a stale state, NaN or a
+lost vehicle it stops commanding, asks the vehicle to hold or land ([flight] failsafe) and exits
+non-zero. Ctrl-C lands and disarms; a second Ctrl-C stops at once.
+"""
+
+EPILOG = """\
+examples:
+  offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540
+  offboard run --config configs/sih_quadx.toml --connect udpin:0.0.0.0:14540 --mode rates
+  offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --link mavsdk --mode attitude
+  offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --trajectory path.toml
+
+exit status: 0 complete, 2 bad configuration, 3 no vehicle heartbeat, 4 a command refused,
+5 stale state, 6 vehicle lost, 7 envelope breach, 8 NaN, 9 the vehicle left OFFBOARD,
+130 interrupted.
+
+The MAVSDK backend (--link mavsdk) re-sends the last setpoint on its own thread at 20 Hz; this
+program lets none of those re-sends reach the wire (counted as backend_resends_suppressed) and
+stops MAVSDK's offboard stream when the state goes stale, so a stalled controller is never
+hidden from the flight stack.
+"""
+
+RESULT_NAME = "result.json"
+
+
+def add_flight_arguments(p: argparse.ArgumentParser) -> None:
+    """Options `run` and `demo` share."""
+    p.add_argument("--mode", choices=MODES, help="output mode (default: [flight] mode of the config): "
+                   "thrust-torque = SET_ACTUATOR_CONTROL_TARGET, rates = SET_ATTITUDE_TARGET body rates "
+                   "+ thrust (what current PX4 takes), attitude = SET_ATTITUDE_TARGET quaternion + thrust")
+    p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink",
+                   help="MAVLink backend (default pymavlink)")
+    p.add_argument("--trajectory", help="hover | circle | figure8 | waypoint FILE (.toml or .csv) "
+                   "(default: [flight] trajectory)")
+    p.add_argument("--rate-hz", type=float, help="control loop rate, 1..1000 Hz (default: [controller] rate_hz)")
+    p.add_argument("--sync", choices=("timer", "state"), default="timer",
+                   help="timer: fixed-rate loop on the monotonic clock (default); state: one step per fresh "
+                   "state (use it against a simulator in lockstep or faster than real time)")
+    p.add_argument("--no-feedforward", action="store_true",
+                   help="drop the trajectory feedforward (to compare tracking with and without)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("run", help="fly a vehicle over MAVLink (take-off, trajectory, landing)",
+                              description=DESCRIPTION, epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", required=True, help="vehicle file (TOML), e.g. configs/x500.toml")
+    p.add_argument("--connect", default="udpin:0.0.0.0:14540",
+                   help="pymavlink connection string: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+                   "or a serial device (default udpin:0.0.0.0:14540, where PX4 SITL sends)")
+    p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
+    p.add_argument("--target-system", type=int, help="vehicle system id (default: the first vehicle heard)")
+    p.add_argument("--log-dir", help="log directory (default logs/flight-YYYYmmdd-HHMMSS)")
+    add_flight_arguments(p)
+    p.set_defaults(func=main)
+
+
+def pick_design_kind(cfg: Config, mode: str) -> str:
+    """The design a mode flies: rates -> rates, attitude -> attitude, thrust-torque -> the
+    config's wrench design (lqi when the config names a reduced one)."""
+    if mode in ("rates", "attitude"):
+        return mode
+    kind = cfg.controller.design
+    return kind if kind in ("poles", "lqr", "dlqr", "lqi") else "lqi"
+
+
+@dataclasses.dataclass
+class FlightSetup:
+    cfg: Config
+    fc: FlightConfig
+    mode: str
+    trajectory: str
+    rate_hz: float
+    controller: object
+
+
+def setup_flight(args) -> FlightSetup:
+    """Config, [flight] table, design and controller from the command line (ConfigError on bad input)."""
+    from ..controller import Controller
+    from ..design import load_or_design
+
+    cfg = load_config(args.config)
+    fc = FlightConfig.from_config(cfg)
+    mode = args.mode or fc.mode
+    rate_hz = float(args.rate_hz) if args.rate_hz else cfg.controller.rate_hz
+    if not 1.0 <= rate_hz <= 1000.0:
+        raise ConfigError(cfg.path, "--rate-hz", f"must be in [1, 1000] Hz, got {rate_hz:g}")
+    if rate_hz != cfg.controller.rate_hz:
+        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, rate_hz=rate_hz))
+    design = load_or_design(cfg, pick_design_kind(cfg, mode))
+    try:
+        controller = Controller(design, cfg.vehicle, cfg.controller, mode,
+                                feedforward=not getattr(args, "no_feedforward", False))
+    except ValueError as e:
+        raise ConfigError(cfg.path, "controller.design", str(e)) from None
+    trajectory = args.trajectory or fc.trajectory
+    check_trajectory(cfg, fc, trajectory)
+    return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller)
+
+
+def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str) -> None:
+    """Build the trajectory once from a dummy start so a bad name, file or option is a
+    ConfigError before anything connects."""
+    from ..trajectory import load_trajectory
+    try:
+        load_trajectory(trajectory, (0.0, 0.0, 0.0), fc.takeoff_altitude_m, **fc.options_for(trajectory))
+    except ValueError as e:
+        raise ConfigError(cfg.path, "flight.trajectory_options", f"trajectory {trajectory!r}: {e}") from None
+
+
+def default_log_dir() -> Path:
+    return Path("logs") / time.strftime("flight-%Y%m%d-%H%M%S")
+
+
+def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_state: bool,
+        link_kwargs: dict | None = None, echo=None, install_signals: bool = True):
+    """Open the log and the link, fly, close both; returns the FlightResult."""
+    from ..flight import ExitReason, Flight, Interrupt
+    from ..link import open_link
+    from ..logs import FlightLog, write_atomic
+
+    log = FlightLog(log_dir, controller=setup.controller,
+                    meta={"config": str(setup.cfg.path), "connect": connect, "link": backend,
+                          "trajectory": setup.trajectory, "sync": "state" if sync_state else "timer"})
+    link = None
+    result = None
+    try:
+        link = open_link(backend, connect, on_frame=log.record_mavlink, **(link_kwargs or {}))
+        flight = Flight(link, setup.controller, setup.fc, setup.trajectory, setup.rate_hz,
+                        sync_state=sync_state, log=log,
+                        trajectory_options=setup.fc.options_for(setup.trajectory), echo=echo)
+        old = {}
+        if install_signals:
+            def on_signal(signum, frame):
+                flight.request_stop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, on_signal)
+        try:
+            result = flight.run()
+        except Interrupt:
+            # An interrupt outside the flight's own handling (before it started or while it
+            # was wrapping up): nothing more is commanded.
+            result = flight.result
+            if result.reason.code == 0:
+                result.reason, result.detail = ExitReason.INTERRUPTED, "interrupted"
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+        log.record_event(time.monotonic() - flight._t_wall0, "result", json.dumps(result.as_dict()))
+        return result
+    finally:
+        if link is not None:
+            link.close()
+        log.close()
+        if result is not None:
+            write_atomic(Path(log_dir) / RESULT_NAME, json.dumps(result.as_dict(), indent=2) + "\n")
+
+
+def main(args) -> int:
+    setup = setup_flight(args)
+    log_dir = Path(args.log_dir) if args.log_dir else default_log_dir()
+    link_kwargs = {"baud": args.baud}
+    if args.target_system is not None:
+        link_kwargs["target_system"] = args.target_system
+    result = fly(setup, args.connect, args.link, log_dir, args.sync == "state", link_kwargs)
+    if args.json:
+        out = result.as_dict()
+        out["log_dir"] = str(log_dir)
+        print(json.dumps(out))
+    else:
+        print(f"offboard: logs in {log_dir}", file=sys.stderr)
+    return result.exit_code

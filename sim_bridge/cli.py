@@ -1,0 +1,196 @@
+"""``sim-bridge``: run the simulated quadrotor behind MAVLink endpoints, like PX4 SITL.
+
+Startup is ordered for a fast first HEARTBEAT: arguments, the vehicle file and the sockets come
+first (light imports), a HEARTBEAT goes out, and a helper thread keeps sending them while the
+physics and the model (numpy, scipy, control) load.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+
+DESCRIPTION = """\
+A simulated quadrotor that speaks MAVLink 2 over UDP the way PX4 SITL does, so the offboard
+controller, MAVSDK, MAVProxy or QGroundControl can fly it on this machine.
+
+By default it sends to udpout:127.0.0.1:14540 (offboard / API peer; listen there with
+pymavlink 'udpin:0.0.0.0:14540' or MAVSDK 'udpin://0.0.0.0:14540') and to
+udpout:127.0.0.1:14550 (ground station), and answers whoever talks back.
+"""
+
+EPILOG = """\
+examples:
+  sim-bridge --config configs/x500.toml
+  sim-bridge --config configs/x500.toml --speed 5 --json-status
+  sim-bridge --config configs/seed.toml --mavlink udpout:127.0.0.1:24540 --lockstep --step-ms 4
+  sim-bridge --config configs/x500.toml --wind 3,0,0,0.5 --seed 7 --log /tmp/simlog
+
+clock modes:
+  (default)   real time; --speed N runs N times faster (the real-time factor achieved is reported)
+  --lockstep  simulation time advances --step-ms (default 4 ms) per setpoint message
+              (SET_ACTUATOR_CONTROL_TARGET, SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED);
+              after each step one ATTITUDE_QUATERNION, LOCAL_POSITION_NED, ATTITUDE and ODOMETRY
+              go back to the sender. HEARTBEAT and slow streams keep the wall clock.
+
+The vehicle file's [sim] table makes the plant differ from the design model (mass_scale,
+inertia_scale, motor_scale, drag, wind, noise, home, [sim.params] COM_OF_LOSS_T ...).
+Exit status: 0 on Ctrl-C / SIGTERM / --duration, 2 on a bad vehicle file or argument.
+"""
+
+
+def _positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {s}")
+    return v
+
+
+def _wind(s: str) -> tuple[float, float, float, float]:
+    parts = s.split(",")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N,E,D[,GUST] in m/s, got {s!r}") from None
+    if len(vals) not in (3, 4) or not all(abs(v) < 1e3 for v in vals):
+        raise argparse.ArgumentTypeError(f"expected N,E,D[,GUST] in m/s, got {s!r}")
+    if len(vals) == 3:
+        vals.append(0.0)
+    if vals[3] < 0:
+        raise argparse.ArgumentTypeError(f"gust must be >= 0, got {vals[3]}")
+    return tuple(vals)  # type: ignore[return-value]
+
+
+def _sysid(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {s!r}") from None
+    if not 1 <= v <= 255:
+        raise argparse.ArgumentTypeError(f"must be in 1..255, got {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sim-bridge", description=DESCRIPTION, epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", required=True, metavar="FILE", help="vehicle file (TOML), e.g. configs/x500.toml")
+    p.add_argument("--mavlink", action="append", metavar="URL",
+                   help="pymavlink connection string, repeatable; the first one REPLACES the defaults "
+                        "(udpout:127.0.0.1:14540 and udpout:127.0.0.1:14550)")
+    clk = p.add_mutually_exclusive_group()
+    clk.add_argument("--speed", type=_positive_float, default=None, metavar="N",
+                     help="run N times faster than real time (default 1)")
+    clk.add_argument("--lockstep", action="store_true", help="advance one step per setpoint message")
+    p.add_argument("--step-ms", type=_positive_float, default=None, metavar="MS",
+                   help="lockstep step in milliseconds (default 4)")
+    p.add_argument("--seed", type=int, default=0, help="random seed for noise and gusts (default 0)")
+    p.add_argument("--wind", type=_wind, default=None, metavar="N,E,D[,GUST]",
+                   help="steady wind in m/s NED (air moving towards N, E, D) and gust 1-sigma m/s")
+    p.add_argument("--sysid", type=_sysid, default=1, help="MAVLink system id (default 1)")
+    p.add_argument("--compid", type=_sysid, default=1, help="MAVLink component id (default 1, autopilot)")
+    p.add_argument("--log", metavar="DIR", default=None,
+                   help="write DIR/state.csv (true state each control tick) and DIR/events.jsonl")
+    p.add_argument("--json-status", action="store_true",
+                   help="print one JSON object per second (t_sim_s, mode, armed, position_ned_m, ...)")
+    p.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+                   help="exit after S wall-clock seconds")
+    return p
+
+
+class _BootHeartbeat(threading.Thread):
+    """Sends the boot HEARTBEAT once a second until the simulator proper takes over."""
+
+    def __init__(self, endpoints):
+        super().__init__(daemon=True, name="boot-heartbeat")
+        self.endpoints = endpoints
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        from .mavlink_endpoints import BOOT_BASE_MODE, BOOT_CUSTOM_MODE, heartbeat_msg
+
+        while not self.done.is_set():
+            msg = heartbeat_msg(BOOT_BASE_MODE, BOOT_CUSTOM_MODE, 0)
+            for ep in self.endpoints:
+                ep.send(msg)
+            self.done.wait(1.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    stop = {"flag": False, "bridge": None}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+        if stop["bridge"] is not None:
+            stop["bridge"].stopping = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    args = build_parser().parse_args(argv)
+    if args.step_ms is not None and not args.lockstep:
+        print("sim-bridge: --step-ms needs --lockstep", file=sys.stderr)
+        return 2
+    from offboard.config import ConfigError, load_config
+
+    from .sim_config import parse_sim_table
+
+    try:
+        cfg = load_config(args.config)
+        sim = parse_sim_table(cfg.path, cfg.raw.get("sim"))
+    except ConfigError as e:
+        print(f"sim-bridge: {e}", file=sys.stderr)
+        return 2
+    if args.wind is not None:
+        import dataclasses
+
+        n, e_, d, gust = args.wind
+        sim = dataclasses.replace(sim, wind_ned_m_s=(n, e_, d), gust_std_m_s=gust)
+
+    from .mavlink_endpoints import DEFAULT_URLS, open_endpoints
+
+    urls = args.mavlink or list(DEFAULT_URLS)
+    try:
+        endpoints = open_endpoints(urls, args.sysid, args.compid)
+    except (OSError, ValueError) as e:
+        print(f"sim-bridge: cannot open MAVLink endpoint: {e}", file=sys.stderr)
+        return 2
+    boot = _BootHeartbeat(endpoints)
+    boot.start()
+
+    from .bridge import SimBridge
+    from .clock import Clock
+
+    clock = Clock(speed=args.speed or 1.0, lockstep=args.lockstep,
+                  step_s=(args.step_ms or 4.0) / 1000.0)
+    bridge = SimBridge(cfg, sim, endpoints, clock, seed=args.seed, sysid=args.sysid, compid=args.compid,
+                       log_dir=args.log)
+    boot.done.set()
+    boot.join()
+    stop["bridge"] = bridge
+    bridge.stopping = stop["flag"]
+    mode = "lockstep %g ms" % (clock.step_s * 1000) if clock.lockstep else "speed x%g" % clock.speed
+    print(f"sim-bridge: {cfg.raw['vehicle'].get('name') or cfg.path.name} sysid {args.sysid}, {mode}, "
+          f"endpoints {', '.join(urls)}", file=sys.stderr, flush=True)
+
+    def on_status(st) -> None:
+        if args.json_status:
+            print(json.dumps(st.as_dict()), flush=True)
+        else:
+            print(st.line(), flush=True)
+
+    try:
+        bridge.run(on_status=on_status, duration_s=args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bridge.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

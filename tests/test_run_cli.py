@@ -1,0 +1,67 @@
+"""`offboard run` as a user runs it: a subprocess, real UDP, the real simulator."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+
+from offboard.cli import main
+from test_flight_sim import REPO, Sim, check_logs, free_udp_port, quick_config, wait_phase
+
+OFFBOARD = [sys.executable, "-m", "offboard"]
+
+
+def test_sigint_lands_disarms_and_flushes_the_logs(tmp_path):
+    cfg = quick_config(tmp_path, options={"hover": {"duration_s": 60.0}})
+    port = free_udp_port()
+    sim = Sim(cfg, port, log_path=tmp_path / "sim.log")
+    log_dir = tmp_path / "log"
+    try:
+        proc = subprocess.Popen(OFFBOARD + ["run", "--config", str(cfg), "--connect", f"udpin:127.0.0.1:{port}",
+                                            "--trajectory", "hover", "--mode", "rates", "--sync", "state",
+                                            "--log-dir", str(log_dir), "--json"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+        try:
+            assert wait_phase(log_dir, "track", 30.0)
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        assert proc.returncode == 130, err
+        result = json.loads(out)
+        assert result["reason"] == "INTERRUPTED"
+        phases = [p["phase"] for p in result["phases"]]
+        assert phases[-4:] == ["land", "touchdown", "disarm", "done"] and "track" in phases
+        assert "landing here" in err
+        assert sim.wait_status(lambda d: d["landed"] and not d["armed"], 5.0), sim.last
+        check_logs(log_dir)
+    finally:
+        sim.stop()
+
+
+def test_bad_flight_table_is_a_config_error(tmp_path, capsys):
+    cfg = quick_config(tmp_path, max_tilt_deg=120.0)
+    assert main(["run", "--config", str(cfg), "--connect", "udpin:127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err
+    assert "flight.max_tilt_deg" in err and "must be in [1.0, 89.0]" in err
+
+
+def test_unknown_trajectory_is_a_config_error(tmp_path, capsys):
+    cfg = quick_config(tmp_path)
+    assert main(["run", "--config", str(cfg), "--trajectory", "spiral"]) == 2
+    assert "not a trajectory" in capsys.readouterr().err
+
+
+def test_no_vehicle_is_a_clear_message(tmp_path, capsys):
+    cfg = quick_config(tmp_path, connect_timeout_s=0.5)
+    port = free_udp_port()
+    code = main(["run", "--config", str(cfg), "--connect", f"udpin:127.0.0.1:{port}", "--log-dir",
+                 str(tmp_path / "log"), "--json"])
+    assert code == 3
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert out["reason"] == "NO_HEARTBEAT" and "udpin:0.0.0.0:14540" in out["detail"]
+    assert "no HEARTBEAT" in cap.err
