@@ -36,11 +36,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser(__doc__).parse_args(argv)
     runs = 1 if args.smoke else 7
     rows = []
-    for kind in DESIGN_KINDS:
+    for i, kind in enumerate(DESIGN_KINDS):
         in_process_s(kind)  # warm imports and caches once
-        proc = summarize(process_wall_s(kind) for _ in range(runs))
+        # The smoke form starts one `offboard tune` process, not one per kind.
+        proc = summarize(process_wall_s(kind) for _ in range(runs if not args.smoke or i == 0 else 0))
         call = summarize(in_process_s(kind) for _ in range(runs * 3))
-        rows.append({"design": kind, "process_p50_s": proc["p50"], "process_max_s": proc["max"],
+        rows.append({"design": kind, "process_p50_s": proc.get("p50"), "process_max_s": proc.get("max"),
                      "design_p50_ms": call["p50"] * 1e3, "design_max_ms": call["max"] * 1e3,
                      "process": proc, "design_call": call})
     print(table(rows, [("design", "design", "s"), ("process_p50_s", "offboard tune p50 (s)", ".3f"),

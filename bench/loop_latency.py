@@ -57,6 +57,8 @@ def bench_config(directory: Path) -> Path:
     fl["trajectory"] = "hover"
     fl["pre_stream_s"] = 0.2
     fl["settle_s"] = 0.5
+    fl["takeoff_altitude_m"] = 1.0
+    fl["land_speed_m_s"] = 2.0            # an interrupt's landing (loop_steadiness) ends soon
     fl["altitude_band_m"] = [-1.0, 10.0]
     fl["trajectory_options"]["hover"] = {"duration_s": 3600.0}
     path = directory / "bench_x500.toml"

@@ -20,6 +20,7 @@ from .flight_stack import (ACCEPTED, DENIED, FORCE_MAGIC, INT_PARAMS, SEV_WARNIN
 from .mavlink_endpoints import (LOCKSTEP_STATE, WALL_STREAMS, BadInputCounters, Endpoint, mavlink as M)
 from .plant import Estimator, Plant
 from .sim_config import SimConfig, estimate_params, plant_params
+from .trust import REQUEST_ONLY_COMMANDS, TrustGate, refused_counts
 
 SETPOINT_TYPES = frozenset({"SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"})
 # In lockstep, state is also sent at this wall-clock rate while no setpoints come.
@@ -44,6 +45,7 @@ class Status:
     failsafe: bool
     bad_input: dict
     physics_steps: int
+    refused: dict
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -54,12 +56,15 @@ class Status:
                          " landed" if self.landed else " in-air"])
         return (f"t={self.t_sim_s:8.2f}s {self.mode:<12} {'ARMED   ' if self.armed else 'disarmed'} "
                 f"ned=({n:+7.2f},{e:+7.2f},{d:+7.2f}) m  sp={self.setpoint_rate_hz:5.1f} Hz  "
-                f"rtf={self.realtime_factor:5.2f}  bad={self.bad_input['total']}{flags}")
+                f"rtf={self.realtime_factor:5.2f}  bad={self.bad_input['total']} "
+                f"refused={self.refused['total']}{flags}")
 
 
 class SimBridge:
     def __init__(self, cfg, sim: SimConfig, endpoints: list[Endpoint], clock: Clock, seed: int = 0,
-                 sysid: int = 1, compid: int = 1, log_dir: str | Path | None = None):
+                 sysid: int = 1, compid: int = 1, log_dir: str | Path | None = None,
+                 peer_sysid: int | None = None, peer_compid: int | None = None):
+        """Endpoints signed beforehand (trust.sign_endpoints) make the bridge require signatures."""
         self.cfg = cfg
         self.sim = sim
         self.endpoints = endpoints
@@ -77,6 +82,9 @@ class SimBridge:
         self.steps_per_tick = max(1, int(round(sim.physics_rate_hz / sim.control_rate_hz)))
         self.lockstep_steps = max(1, int(round(clock.step_s * sim.physics_rate_hz)))
         self.bad = BadInputCounters()
+        self.trust = TrustGate(sysid, compid, signing=any(ep.signing is not None for ep in endpoints),
+                               peer_sysid=peer_sysid, peer_compid=peer_compid)
+        self._refused_warned_total = 0
         self.est = self.estimator.update(self.plant.snapshot())
         self._phase = 0
         self.setpoints_received = 0
@@ -220,12 +228,30 @@ class SimBridge:
             self.broadcast(tm.statustext(severity, text))
             self._event({"t_sim_s": self.plant.t_s, "severity": severity, "text": text})
         self.fs.events.clear()
+        if wall_s - self._bad_warned_wall < 1.0:
+            return
+        # One warning a second at most, for bad input and refused frames together.
         total = self.bad.total
-        if total > self._bad_warned_total and wall_s - self._bad_warned_wall >= 1.0:
-            kinds = ", ".join(f"{k} {v}" for k, v in self.bad.counts.items() if v)
-            self.broadcast(tm.statustext(SEV_WARNING, f"Bad input dropped: {total - self._bad_warned_total}"))
-            self._event({"t_sim_s": self.plant.t_s, "severity": SEV_WARNING, "text": f"bad input: {kinds}"})
-            self._bad_warned_total, self._bad_warned_wall = total, wall_s
+        refused = self.refused()
+        parts, log = [], []
+        if total > self._bad_warned_total:
+            parts.append(f"Bad input dropped: {total - self._bad_warned_total}")
+            log.append("bad input: " + ", ".join(f"{k} {v}" for k, v in self.bad.counts.items() if v))
+        if refused["total"] > self._refused_warned_total:
+            new = refused["total"] - self._refused_warned_total
+            kinds = ", ".join(f"{k} {refused[k]}" for k in ("unsigned", "bad_signature", "replayed", "wrong_peer")
+                              if refused[k])
+            parts.append(f"Refused {new} (total {kinds})")
+            log.append("refused: " + kinds)
+        if parts:
+            self.broadcast(tm.statustext(SEV_WARNING, "; ".join(parts)[:50]))
+            self._event({"t_sim_s": self.plant.t_s, "severity": SEV_WARNING, "text": "; ".join(log)})
+            self._bad_warned_total, self._refused_warned_total = total, refused["total"]
+            self._bad_warned_wall = wall_s
+
+    def refused(self) -> dict:
+        """Frames refused by kind (unsigned, bad_signature, replayed, wrong_peer), total, signed_ok."""
+        return refused_counts(self.trust, [ep.signing for ep in self.endpoints])
 
     def _event(self, d: dict) -> None:
         if self._log_events is not None:
@@ -267,17 +293,20 @@ class SimBridge:
     def handle(self, ep: Endpoint, msg) -> None:
         t = msg.get_type()
         if t in SETPOINT_TYPES:
-            if self._for_us(msg):
+            if self._for_us(msg) and self.trust.may_act(msg) and self._may_steer(msg):
                 self.handle_setpoint(ep, msg, t)
             return
-        if t == "COMMAND_LONG":
-            if self._for_us(msg):
+        if t == "COMMAND_LONG" or t == "COMMAND_INT":
+            if not self._for_us(msg):
+                return
+            if msg.command not in REQUEST_ONLY_COMMANDS and not self.trust.may_act(msg):
+                self._ack(ep, msg, msg.command, DENIED)
+                return
+            if t == "COMMAND_LONG":
                 p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
-                self.handle_command(ep, msg, msg.command, p)
-        elif t == "COMMAND_INT":
-            if self._for_us(msg):
+            else:
                 p = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
-                self.handle_command(ep, msg, msg.command, p)
+            self.handle_command(ep, msg, msg.command, p)
         elif t == "TIMESYNC":
             if msg.tc1 == 0:
                 ep.send(M.MAVLink_timesync_message(int(self.plant.t_s * 1e9), msg.ts1))
@@ -285,13 +314,18 @@ class SimBridge:
             if msg.target_system == 0:
                 ep.send(M.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
         elif t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
-            if self._for_us(msg):
+            if self._for_us(msg) and (t != "PARAM_SET" or self.trust.may_act(msg)):
                 self.handle_param(ep, msg, t)
         elif t in ("MISSION_REQUEST_LIST", "MISSION_COUNT", "MISSION_CLEAR_ALL", "MISSION_REQUEST_INT",
                    "MISSION_REQUEST"):
-            if self._for_us(msg):
+            if self._for_us(msg) and (t not in ("MISSION_COUNT", "MISSION_CLEAR_ALL") or self.trust.may_act(msg)):
                 self.handle_mission(ep, msg, t)
         # HEARTBEAT and anything else from peers: nothing to do.
+
+    def _may_steer(self, msg) -> bool:
+        # COM_OF_LOSS_T runs on sim time, except in lockstep where sim time waits for setpoints.
+        t = self.clock.wall_s() if self.clock.lockstep else self.plant.t_s
+        return self.trust.may_steer(msg, self.fs.mode == "OFFBOARD", t, self.fs.params["COM_OF_LOSS_T"])
 
     def handle_setpoint(self, ep: Endpoint, msg, t: str) -> None:
         now = self.plant.t_s
@@ -426,7 +460,7 @@ class SimBridge:
             velocity_ned_m_s=[round(p.vn, 4), round(p.ve, 4), round(p.vd, 4)],
             setpoint_rate_hz=round(rate, 2), realtime_factor=round(self.clock.sample_rate(wall_s, p.t_s), 3),
             landed=self.fs.landed, crashed=p.crashed, failsafe=self.fs.failsafe,
-            bad_input=self.bad.as_dict(), physics_steps=p.steps)
+            bad_input=self.bad.as_dict(), physics_steps=p.steps, refused=self.refused())
         self.last_status = st
         self._event({"status": st.as_dict()})
         return st

@@ -35,9 +35,29 @@ clock modes:
               after each step one ATTITUDE_QUATERNION, LOCAL_POSITION_NED, ATTITUDE and ODOMETRY
               go back to the sender. HEARTBEAT and slow streams keep the wall clock.
 
+who may command it (see sim_bridge/trust.py):
+  acting messages: setpoints, COMMAND_LONG/INT (except REQUEST_MESSAGE, GET_MESSAGE_INTERVAL,
+  REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION), PARAM_SET, mission writes.
+  --signing-key FILE  MAVLink 2 signing with the 32-byte key in FILE (64 hex digits, mode 0600;
+                      make one with: offboard keygen FILE, and give the same file to offboard).
+  --signing           the same with the key from $MAVLINK_SIGNING_KEY. Without one of these two
+                      flags there is no signing, whatever the environment holds.
+  With signing everything sent is signed; acting messages need a good signature; replays (old
+  timestamps) are dropped. A ground station that does not sign still SEES the vehicle (its
+  HEARTBEAT, requests and parameter reads are answered) but cannot command it: its commands get
+  COMMAND_ACK DENIED, its setpoints and PARAM_SETs are dropped. Only the key's fingerprint is
+  printed, never the key.
+  --peer-sysid N [--peer-compid M]  only that sender may act (default: any sender but the
+                      vehicle itself).
+  The offboard stream belongs to the sender of the first accepted setpoint: while the vehicle is
+  in OFFBOARD, or that sender's last setpoint is less than COM_OF_LOSS_T old, setpoints from any
+  other system/component are ignored. A failsafe or a mode change frees it.
+  Refused frames are counted by kind in --json-status "refused" (unsigned, bad_signature,
+  replayed, wrong_peer) and reported in a STATUSTEXT at most once a second.
+
 The vehicle file's [sim] table makes the plant differ from the design model (mass_scale,
 inertia_scale, motor_scale, drag, wind, noise, home, [sim.params] COM_OF_LOSS_T ...).
-Exit status: 0 on Ctrl-C / SIGTERM / --duration, 2 on a bad vehicle file or argument.
+Exit status: 0 on Ctrl-C / SIGTERM / --duration (logs closed), 2 on a bad vehicle file, key or argument.
 """
 
 
@@ -94,6 +114,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steady wind in m/s NED (air moving towards N, E, D) and gust 1-sigma m/s")
     p.add_argument("--sysid", type=_sysid, default=1, help="MAVLink system id (default 1)")
     p.add_argument("--compid", type=_sysid, default=1, help="MAVLink component id (default 1, autopilot)")
+    sig = p.add_mutually_exclusive_group()
+    sig.add_argument("--signing-key", metavar="FILE", default=None,
+                     help="sign and require signatures with the key in FILE (mode 0600; offboard keygen FILE)")
+    sig.add_argument("--signing", action="store_true",
+                     help="sign and require signatures with the key in $MAVLINK_SIGNING_KEY")
+    p.add_argument("--peer-sysid", type=_sysid, default=None, metavar="N",
+                   help="only this system id may command the vehicle (default: any but the vehicle)")
+    p.add_argument("--peer-compid", type=_sysid, default=None, metavar="N",
+                   help="with --peer-sysid: only this component id of it")
     p.add_argument("--log", metavar="DIR", default=None,
                    help="write DIR/state.csv (true state each control tick) and DIR/events.jsonl")
     p.add_argument("--json-status", action="store_true",
@@ -145,6 +174,21 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"sim-bridge: {e}", file=sys.stderr)
         return 2
+    if args.peer_compid is not None and args.peer_sysid is None:
+        print("sim-bridge: --peer-compid needs --peer-sysid", file=sys.stderr)
+        return 2
+    key = None
+    if args.signing_key is not None or args.signing:
+        from offboard.signing import KEY_ENV, SigningKeyError, load_key
+
+        try:
+            key = load_key(args.signing_key)
+        except (SigningKeyError, OSError) as e:
+            print(f"sim-bridge: signing key: {e}", file=sys.stderr)
+            return 2
+        if key is None:
+            print(f"sim-bridge: --signing needs ${KEY_ENV} (64 hex digits)", file=sys.stderr)
+            return 2
     if args.wind is not None:
         import dataclasses
 
@@ -159,6 +203,15 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as e:
         print(f"sim-bridge: cannot open MAVLink endpoint: {e}", file=sys.stderr)
         return 2
+    signing_note = "no signing"
+    if key is not None:
+        from offboard.signing import key_fingerprint
+
+        from .trust import sign_endpoints
+
+        sign_endpoints(endpoints, key)
+        signing_note = f"signing key {key_fingerprint(key)}"
+        del key
     boot = _BootHeartbeat(endpoints)
     boot.start()
 
@@ -168,14 +221,14 @@ def main(argv: list[str] | None = None) -> int:
     clock = Clock(speed=args.speed or 1.0, lockstep=args.lockstep,
                   step_s=(args.step_ms or 4.0) / 1000.0)
     bridge = SimBridge(cfg, sim, endpoints, clock, seed=args.seed, sysid=args.sysid, compid=args.compid,
-                       log_dir=args.log)
+                       log_dir=args.log, peer_sysid=args.peer_sysid, peer_compid=args.peer_compid)
     boot.done.set()
     boot.join()
     stop["bridge"] = bridge
     bridge.stopping = stop["flag"]
     mode = "lockstep %g ms" % (clock.step_s * 1000) if clock.lockstep else "speed x%g" % clock.speed
     print(f"sim-bridge: {cfg.raw['vehicle'].get('name') or cfg.path.name} sysid {args.sysid}, {mode}, "
-          f"endpoints {', '.join(urls)}", file=sys.stderr, flush=True)
+          f"endpoints {', '.join(urls)}, {signing_note}", file=sys.stderr, flush=True)
 
     def on_status(st) -> None:
         if args.json_status:

@@ -64,6 +64,9 @@ WALL_STREAMS = frozenset({
 LOCKSTEP_STATE = (M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                   M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ODOMETRY)
 
+# pymavlink's BAD_DATA reason for a frame the signing check refused.
+SIGNATURE_REFUSED = "Invalid signature"
+
 BAD_KINDS = ("garbage", "bad_crc", "truncated", "unknown_id", "malformed", "bad_setpoint", "wrong_target")
 
 
@@ -182,6 +185,14 @@ class Endpoint:
         self.next_due: dict[int, float] = {}
         self.rx_datagrams = 0
         self.tx_messages = 0
+        self.signing = None  # SigningCounters once enable_signing() ran
+
+    def enable_signing(self, key: bytes, link_id: int, allow_unsigned) -> None:
+        """Sign all this endpoint sends; refuse unsigned frames except the ids ``allow_unsigned``
+        passes, wrongly signed and replayed ones (counted by kind in ``self.signing``)."""
+        from offboard.signing import enable_signing
+
+        self.signing = enable_signing(self.mav, key, link_id=link_id, allow_unsigned=allow_unsigned)
 
     @property
     def sock(self):
@@ -216,7 +227,9 @@ class Endpoint:
         for m in msgs:
             t = m.get_type()
             if t == "BAD_DATA":
-                bad.add(classify_bad_data(getattr(m, "reason", "")))
+                reason = getattr(m, "reason", "")
+                if reason != SIGNATURE_REFUSED:  # already counted by kind in self.signing
+                    bad.add(classify_bad_data(reason))
             elif t.startswith("UNKNOWN"):
                 bad.add("unknown_id")
             else:

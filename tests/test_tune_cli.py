@@ -130,9 +130,11 @@ def test_every_documented_option_exists():
                 "--max-integral", "--q", "--r", "--json", "--plot", "--write", "--analysis", "--initial"):
         assert opt in tune_help
     readme = (ROOT / "README.md").read_text()
-    for line in readme.splitlines():
-        if line.strip().startswith("offboard tune "):
-            parser.parse_args(line.split()[1:])
+    commands = [line.split("#")[0].split() for line in readme.splitlines()
+                if line.strip().startswith("offboard ")]
+    assert len(commands) >= 8
+    for words in commands:
+        parser.parse_args(words[1:])      # SystemExit (status 2) on an unknown option
 
 
 def test_console_script_help():

@@ -11,7 +11,7 @@ Backends: :mod:`offboard.link.pymavlink_link` (default) and :mod:`offboard.link.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Any, Callable, Protocol
 
 from ..state import Setpoint
 from .assembler import StateSample
@@ -77,10 +77,25 @@ class LinkCounters:
     commands_sent: int = 0
     acks_received: int = 0
     backend_resends_suppressed: int = 0   # MAVSDK's own 20 Hz re-sends we kept off the wire
+    wrong_peer: int = 0              # good frames from another system/component than the vehicle, ignored
+    out_of_order: int = 0            # state older than the newest already taken (reordered, duplicated)
+    signing: Any = None              # offboard.signing.SigningCounters when signing is on
     by_type: dict[str, int] = field(default_factory=dict)
+
+    def refused(self) -> dict[str, int]:
+        """Frames refused by kind (signing kinds only when signing is on)."""
+        out = {"wrong_peer": self.wrong_peer, "not_finite": self.rx_rejected, "garbage": self.rx_bad}
+        if self.signing is not None:
+            s = self.signing
+            out.update(unsigned=s.unsigned, bad_signature=s.bad_signature, replayed=s.replayed)
+            # a refused signed frame also makes the parser report BAD_DATA: not garbage too
+            out["garbage"] = max(0, self.rx_bad - s.refused)
+        return out
 
     def as_dict(self) -> dict:
         d = dict(self.__dict__)
+        d["signing"] = self.signing.as_dict() if self.signing is not None else None
+        d["refused"] = self.refused()
         for _ in range(5):
             try:   # the receive thread may add a message type meanwhile
                 d["by_type"] = dict(sorted(list(self.by_type.items())))

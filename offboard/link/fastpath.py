@@ -32,13 +32,11 @@ _HDR = struct.Struct("<BBBBBBBHB")           # stx len incompat compat seq sys c
 
 
 def _crc_table() -> tuple[int, ...]:
+    # The X.25 step for a byte depends on the byte only through i = (crc ^ byte) & 0xFF:
+    # crc' = (crc >> 8) ^ T[i].
     table = []
-    for b in range(256):
-        crc = 0xFFFF
-        tmp = b ^ (crc & 0xFF)
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        # X.25 step for one byte from an all-ones register, with the register's own bits removed,
-        # leaves the byte's contribution: crc' = (crc >> 8) ^ T[(crc ^ b) & 0xFF].
+    for i in range(256):
+        tmp = (i ^ (i << 4)) & 0xFF
         table.append(((tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF)
     return tuple(table)
 

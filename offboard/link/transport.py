@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from typing import Callable
 
 os.environ.setdefault("MAVLINK20", "1")   # our frames are MAVLink 2 from the first byte
 
@@ -16,6 +17,8 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from . import CommandResult, FrameSink, LinkCounters, LinkError, NoHeartbeatError, VehicleStatus, normalize_url  # noqa: E402
+from ..signing import enable_signing  # noqa: E402
+from .trust import RefusalReporter  # noqa: E402
 from .px4 import (MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER,  # noqa: E402
                   MAV_TYPE_ONBOARD_CONTROLLER, MODE_FLAG_SAFETY_ARMED, Px4Mode,
                   ACK_IN_PROGRESS, ACK_TEMPORARILY_REJECTED)
@@ -31,7 +34,8 @@ class Transport:
     def __init__(self, url: str, on_frame: FrameSink | None = None, source_system: int = 1,
                  source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
                  target_system: int | None = None, target_component: int | None = None,
-                 baud: int = 57600):
+                 baud: int = 57600, signing_key: bytes | None = None, signing_link_id: int = 0,
+                 on_notice: Callable[[str], None] | None = None):
         self.url = normalize_url(url)
         self.on_frame = on_frame
         self.source_system = source_system
@@ -52,6 +56,10 @@ class Transport:
         self._landed_state: int | None = None
         self._last_text = ""
         self.heartbeat_enabled = True
+        # Signing and peer filtering (offboard.link.trust): refusals counted, reported <= 1/s.
+        self._signing_key = signing_key
+        self._signing_link_id = signing_link_id
+        self.refusals = RefusalReporter(self.counters, on_notice)
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -65,6 +73,11 @@ class Transport:
                             "such as udpin:0.0.0.0:14540, udpout:127.0.0.1:14580, "
                             "tcp:127.0.0.1:5760 or /dev/ttyUSB0 with --baud") from None
         self._conn.mav.robust_parsing = True
+        if self._signing_key is not None:
+            # The controller takes no unsigned frame at all: a vehicle's state must be signed.
+            self.counters.signing = enable_signing(self._conn.mav, self._signing_key,
+                                                   self._signing_link_id, allow_unsigned=lambda _id: False)
+            self._signing_key = None     # kept by pymavlink's signing state only
         for target, name in ((self._rx_loop, "mavlink-rx"), (self._hb_loop, "mavlink-hb")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -145,6 +158,7 @@ class Transport:
                 continue
             if msg.get_type() == "BAD_DATA":
                 self.counters.rx_bad += 1
+                self.refusals.poke()
                 continue
             self.counters.rx_messages += 1
             key = f"rx.{msg.get_type()}"
@@ -152,6 +166,12 @@ class Transport:
             if self.on_frame is not None:
                 self.on_frame(bytes(msg.get_msgbuf()), time.time())
             self._track(msg)
+            if self.target_system is not None and (
+                    msg.get_srcSystem() != self.target_system
+                    or (self.target_component is not None and msg.get_srcComponent() != self.target_component)):
+                self.counters.wrong_peer += 1     # not our vehicle: no handler sees it
+                self.refusals.poke()
+                continue
             for h in self.handlers:
                 try:
                     h(msg)
@@ -193,7 +213,7 @@ class Transport:
             raise NoHeartbeatError(
                 f"no HEARTBEAT from {who} on {self.url} within {timeout_s:g} s "
                 f"({self.counters.rx_messages} MAVLink messages, {self.counters.rx_bad} bad frames "
-                f"received). Check that the vehicle or simulator runs and sends to this address "
+                f"received){self.refusals.connect_hint()}. Check that the vehicle or simulator runs and sends to this address "
                 f"(PX4 SITL sends to 127.0.0.1:14540: use udpin:0.0.0.0:14540), and that no "
                 f"other program holds the port.")
         st = self.status()

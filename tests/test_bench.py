@@ -1,0 +1,88 @@
+"""Each benchmark's smoke form runs and writes well-formed JSON (never a timing threshold)."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def smoke(name: str, tmp_path: Path, *extra: str, timeout_s: float = 90.0) -> dict:
+    out = tmp_path / f"{name}.json"
+    run = subprocess.run([sys.executable, "-m", f"bench.{name}", "--smoke", "--out", str(out), *extra],
+                         cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert f"wrote {out}" in run.stdout
+    doc = json.loads(out.read_text())       # strict JSON: write_result refuses NaN
+    assert doc["benchmark"] == name
+    m = doc["machine"]
+    assert m["cpu"] and m["cores"] >= 1 and m["python"].count(".") == 2
+    assert m["packages"]["numpy"] and m["packages"]["pymavlink"]
+    return doc
+
+
+def finite_positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+@pytest.mark.timeout(120)
+def test_loop_latency_smoke(tmp_path):
+    png = tmp_path / "latency.png"
+    doc = smoke("loop_latency", tmp_path, "--plot", str(png))
+    assert doc["smoke"] is True
+    got = {r["contender"] for r in doc["rows"]}
+    assert got == {"floor", "offboard", "offboard-mavsdk", "mavsdk-echo"}
+    for r in doc["rows"]:
+        lat = r["latency_us"]
+        assert lat["n"] > 0, r
+        assert 0 < lat["min"] <= lat["p50"] <= lat["p99"] <= lat["p99_9"] <= lat["max"]
+        assert 0 < r["answered_fraction"] <= 1
+        assert r["per_run"] and "_samples" not in r["per_run"][0]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.timeout(120)
+def test_loop_steadiness_smoke(tmp_path):
+    doc = smoke("loop_steadiness", tmp_path)
+    assert doc["duration_s"] == 2.0 and doc["rate_hz"] == 1000.0
+    assert doc["setpoints"] > 0 and finite_positive(doc["setpoints_per_s"])
+    assert doc["jitter_us"]["n"] == doc["setpoints"] - 1
+    assert len(doc["machine_cpu_busy_percent_per_core"]) == doc["machine"]["cores"]
+    assert doc["flight_exit"] == "INTERRUPTED"          # SIGINT: landed and disarmed on its own
+    assert doc["flight_timing"]["steps"] > 0
+
+
+@pytest.mark.timeout(120)
+def test_sim_speed_smoke(tmp_path):
+    doc = smoke("sim_speed", tmp_path)
+    assert finite_positive(doc["plant_steps_per_s"]["p50"])
+    assert finite_positive(doc["first_heartbeat_s"]["p50"])
+    assert doc["armable_s"]["p50"] >= doc["first_heartbeat_s"]["p50"]
+    assert doc["lockstep"]["exit_code"] == 0, doc["lockstep"]
+    assert finite_positive(doc["lockstep"]["realtime_factor_in_air"]["p50"])
+
+
+@pytest.mark.timeout(60)
+def test_closed_loop_smoke(tmp_path):
+    doc = smoke("closed_loop", tmp_path)
+    assert finite_positive(doc["ratio"]["p50"])
+    d = doc["max_difference"]
+    assert set(d) == {"position_m", "angle_rad", "velocity_m_s", "rate_rad_s"}
+    # The two simulations are of the same loop: they agree to well under the start offset.
+    assert d["position_m"] < 0.05 and d["angle_rad"] < 0.05
+    a, b = doc["final_state"]["project"], doc["final_state"]["python_control"]
+    assert len(a) == len(b) == 12
+
+
+@pytest.mark.timeout(60)
+def test_design_speed_smoke(tmp_path):
+    doc = smoke("design_speed", tmp_path)
+    kinds = [r["design"] for r in doc["rows"]]
+    assert len(kinds) == len(set(kinds)) >= 6
+    assert finite_positive(doc["rows"][0]["process_p50_s"])
+    assert all(finite_positive(r["design_p50_ms"]) for r in doc["rows"])
