@@ -99,7 +99,7 @@ def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workd
     with open(err_path, "w") as err:
         proc = subprocess.Popen(contender_argv(name, port, rate_hz, config, log_dir), cwd=ROOT,
                                 stdout=subprocess.DEVNULL, stderr=err)
-    veh = BenchVehicle(port, rate_hz)
+    veh = BenchVehicle(port, rate_hz, stream_after_peer=name != "floor")
     t_start = time.perf_counter_ns()
     window: dict[str, int] = {}
 

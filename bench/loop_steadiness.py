@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
                                config, log_dir)
         argv_[argv_.index("--sync") + 1] = "timer"
         proc = subprocess.Popen(argv_, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        veh = BenchVehicle(port, args.rate)
+        veh = BenchVehicle(port, args.rate, stream_after_peer=True)
         mark: dict = {}
 
         def until(rec, now_ns: int) -> bool:

@@ -93,7 +93,8 @@ def thrust_tag(payload: bytes) -> int:
 class BenchVehicle:
     """Streams the state to ``127.0.0.1:peer_port`` at ``rate_hz`` and records what comes back."""
 
-    def __init__(self, peer_port: int, rate_hz: float, sysid: int = 1, compid: int = 1):
+    def __init__(self, peer_port: int, rate_hz: float, sysid: int = 1, compid: int = 1,
+                 stream_after_peer: bool = False):
         self.peer = ("127.0.0.1", peer_port)
         self.period_ns = int(round(1e9 / rate_hz))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -107,6 +108,10 @@ class BenchVehicle:
         self._boot_ns = time.perf_counter_ns()
         self._last_ms = -1
         self._hb_due_ns = 0
+        # A companion that rate-limits senders it does not know yet (offboard's datagram
+        # framer) hears our HEARTBEAT first; the state streams once it talks back.
+        self.stream_after_peer = stream_after_peer
+        self.peer_heard = False
 
     @property
     def engaged(self) -> bool:
@@ -157,6 +162,7 @@ class BenchVehicle:
 
     def _datagram(self, data: bytes, t_ns: int) -> None:
         rec = self.rec
+        self.peer_heard = True
         for msg_id, payload, frame in frames(data):
             if msg_id in SETPOINT_IDS:
                 rec.sp_t_ns.append(t_ns)
@@ -198,7 +204,8 @@ class BenchVehicle:
                     continue
             now = time.perf_counter_ns()
             if now >= next_ns:
-                self._send_state(now)
+                if self.peer_heard or not self.stream_after_peer:
+                    self._send_state(now)
                 next_ns += period
                 if now - next_ns > period:
                     skipped = (now - next_ns) // period

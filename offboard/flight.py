@@ -58,6 +58,9 @@ IDLE_AFTER_TOUCHDOWN_S = 0.5
 BRAKE_DECEL_M_S2 = 1.5        # horizontal deceleration of the stop before an interrupt landing
 CONFIRM_TIMEOUT_S = 3.0        # wall time for a HEARTBEAT to confirm an accepted command
 LANDED_STATE_ON_GROUND = 1
+# DO_SET_MODE OFFBOARD attempts: on a link losing 20 % each way one attempt gets through with its
+# ACK 64 % of the time; five leave a 0.03 % chance the command never arrived.
+OFFBOARD_RETRIES = 5
 
 
 class ExitReason(enum.Enum):
@@ -114,6 +117,7 @@ class FlightResult:
     counters: dict = field(default_factory=dict)
     streams: list[str] = field(default_factory=list)
     in_envelope: bool = True
+    attempts: list[dict] = field(default_factory=list)   # earlier flights of a --reconnect run
 
     @property
     def exit_code(self) -> int:
@@ -128,7 +132,8 @@ class FlightResult:
                 "track_rms_position_error_m": num(self.track_rms_m),
                 "track_max_position_error_m": num(self.track_max_m),
                 "max_tilt_deg": self.max_tilt_deg, "in_envelope": self.in_envelope,
-                "timing": self.timing, "counters": self.counters, "streams": self.streams}
+                "timing": self.timing, "counters": self.counters, "streams": self.streams,
+                "attempts": self.attempts}
 
 
 class _Stop(Exception):
@@ -204,11 +209,15 @@ class Flight:
     """One flight over ``link`` with ``controller``; :meth:`run` returns a :class:`FlightResult`.
 
     ``log`` is an :class:`offboard.logs.FlightLog` (or None); ``echo`` prints progress lines.
+    ``connected``: the link is already connected (a flight again after a reconnect,
+    :mod:`offboard.reconnect`): skip the connect, wait for a state newer than the last one.
     """
 
     def __init__(self, link: Link, controller: Controller, fc: FlightConfig, trajectory: str,
                  rate_hz: float, sync_state: bool = False, log=None,
-                 trajectory_options: dict | None = None, echo: Callable[[str], None] | None = None):
+                 trajectory_options: dict | None = None, echo: Callable[[str], None] | None = None,
+                 connected: bool = False):
+        self.connected = connected
         self.link, self.controller, self.fc = link, controller, fc
         self.mode = controller.mode
         self.trajectory_spec = trajectory
@@ -271,12 +280,18 @@ class Flight:
 
     def _fly(self) -> None:
         fc, link, r = self.fc, self.link, self.result
-        try:
-            st = link.connect(fc.connect_timeout_s)
-        except NoHeartbeatError as e:
-            raise _Stop(ExitReason.NO_HEARTBEAT, str(e)) from None
-        except LinkError as e:
-            raise _Stop(ExitReason.NO_HEARTBEAT, str(e)) from None
+        seen = link.latest() if self.connected else None
+        if self.connected:
+            st = link.status()
+            if st is None or st.heartbeat_age_s > fc.heartbeat_timeout_s:
+                raise _Stop(ExitReason.VEHICLE_LOST, "no vehicle HEARTBEAT to fly again with")
+        else:
+            try:
+                st = link.connect(fc.connect_timeout_s)
+            except NoHeartbeatError as e:
+                raise _Stop(ExitReason.NO_HEARTBEAT, str(e)) from None
+            except LinkError as e:
+                raise _Stop(ExitReason.NO_HEARTBEAT, str(e)) from None
         self._say("connect", f"vehicle system {st.system_id} component {st.component_id}, mode "
                   f"{st.mode.name}, {'armed' if st.armed else 'disarmed'} (link {link.name})")
         for s in link.request_streams(self.rate_hz):
@@ -284,7 +299,7 @@ class Flight:
             r.streams.append(line)
             if not s.result.ok:
                 self._say("warning", line + " (continuing with what the vehicle sends)")
-        first = link.wait_fresh(None, fc.connect_timeout_s)
+        first = link.wait_fresh(seen.mark if seen is not None else None, fc.connect_timeout_s)
         if first is None:
             raise _Stop(ExitReason.STALE_STATE,
                         f"no attitude and local position state within {fc.connect_timeout_s:g} s of connecting "
@@ -469,22 +484,23 @@ class Flight:
         elif ph is Phase.ARM:
             res = self._done()
             if res is not None:
-                if not res.ok:
+                # No ACK at all (a lossy link may eat it) is not a refusal: the HEARTBEAT decides.
+                if not res.ok and res.result is not None:
                     self._refused(res, "arming")
                 self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
             if self._confirm_deadline < math.inf:
                 if st.armed:
                     self._say("armed", "armed")
                     self._enter(Phase.OFFBOARD, t_v)
-                    self._submit(self.link.set_mode, OFFBOARD)
+                    self._submit(self.link.set_mode, OFFBOARD, OFFBOARD_RETRIES)
                     self._confirm_deadline = math.inf
                 elif time.monotonic() > self._confirm_deadline:
-                    raise _Stop(ExitReason.REFUSED, "arming was acknowledged but the HEARTBEAT never "
+                    raise _Stop(ExitReason.REFUSED, "arming was sent (accepted, or its ACK lost) but the HEARTBEAT never "
                                 "showed the vehicle armed; check the vehicle's pre-arm state")
         elif ph is Phase.OFFBOARD:
             res = self._done()
             if res is not None:
-                if not res.ok:
+                if not res.ok and res.result is not None:
                     self._refused(res, "switching to OFFBOARD")
                 self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
             if self._confirm_deadline < math.inf:
@@ -493,7 +509,7 @@ class Flight:
                     self.controller.reset()
                     self._enter(Phase.TAKEOFF, t_v)
                 elif time.monotonic() > self._confirm_deadline:
-                    raise _Stop(ExitReason.REFUSED, f"OFFBOARD was acknowledged but the HEARTBEAT shows "
+                    raise _Stop(ExitReason.REFUSED, f"OFFBOARD was sent (accepted, or its ACK lost) but the HEARTBEAT shows "
                                 f"{st.mode.name} ({'armed' if st.armed else 'disarmed'}); check that "
                                 "setpoints reach the vehicle")
         elif ph in COMMANDING:

@@ -7,12 +7,16 @@ to the next future tick instead of bursting to catch up.
 from __future__ import annotations
 
 import math
+import random
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0
+# Timing samples kept per list: beyond this a uniform reservoir sample of all steps, so a long
+# flight's memory stays flat while its percentiles still describe the whole flight.
+MAX_TIMING_SAMPLES = 50_000
 
 
 class Pacer:
@@ -61,13 +65,23 @@ class LoopStats:
     deadline_misses: int = 0          # steps whose compute + send took longer than one period
     late_ticks: int = 0               # timer ticks the loop woke up too late for (skipped)
     skipped_no_fresh_state: int = 0
+    steps: int = 0
+    max_samples: int = MAX_TIMING_SAMPLES
+    _rng: random.Random = field(default_factory=lambda: random.Random(0), repr=False)
 
     def add(self, state_age_s: float, compute_s: float, send_s: float) -> bool:
         """Record one step; True when it missed its deadline (took longer than one period)."""
-        self.state_age_s.append(state_age_s)
-        self.compute_s.append(compute_s)
-        self.send_s.append(send_s)
-        self.latency_s.append(state_age_s + compute_s + send_s)
+        self.steps += 1
+        sample = (state_age_s, compute_s, send_s, state_age_s + compute_s + send_s)
+        lists = (self.state_age_s, self.compute_s, self.send_s, self.latency_s)
+        if len(self.compute_s) < self.max_samples:
+            for xs, x in zip(lists, sample):
+                xs.append(x)
+        else:
+            i = self._rng.randrange(self.steps)
+            if i < self.max_samples:
+                for xs, x in zip(lists, sample):
+                    xs[i] = x
         missed = compute_s + send_s > self.period_s
         self.deadline_misses += int(missed)
         return missed
@@ -76,7 +90,7 @@ class LoopStats:
         def pct(xs: list[float], p: float) -> float | None:
             return float(np.percentile(xs, p)) * 1e3 if xs else None
         return {
-            "steps": len(self.compute_s),
+            "steps": self.steps,
             "latency_ms_p50": pct(self.latency_s, 50), "latency_ms_p99": pct(self.latency_s, 99),
             "state_age_ms_p50": pct(self.state_age_s, 50), "state_age_ms_p99": pct(self.state_age_s, 99),
             "compute_ms_p50": pct(self.compute_s, 50), "compute_ms_p99": pct(self.compute_s, 99),

@@ -349,6 +349,7 @@ class SimBridge:
         if sp is not None:
             fs.accept_setpoint(sp)
             self.setpoints_received += 1
+            self.trust.setpoint_accepted(msg, self.clock.wall_s() if self.clock.lockstep else now)
         if self.clock.lockstep:
             # Any setpoint for us moves time, valid or not: the vehicle flies on its last valid one.
             self.advance(self.lockstep_steps, restart_period=True)

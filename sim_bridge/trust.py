@@ -83,18 +83,21 @@ class TrustGate:
     def may_steer(self, msg, in_offboard: bool, t_s: float, loss_t_s: float) -> bool:
         """The offboard-owner rule for one setpoint from an already admitted sender; ``t_s`` on
         the clock COM_OF_LOSS_T is measured on."""
-        src = (msg.get_srcSystem(), msg.get_srcComponent())
         owner = self.owner
-        if owner is not None and owner.src != src:
-            live = t_s - owner.last_t_s < loss_t_s
-            if in_offboard or live:
-                self.wrong_peer += 1
-                return False
-        if owner is None or owner.src != src:
+        if owner is None or owner.src == (msg.get_srcSystem(), msg.get_srcComponent()):
+            return True
+        if in_offboard or t_s - owner.last_t_s < loss_t_s:
+            self.wrong_peer += 1
+            return False
+        return True
+
+    def setpoint_accepted(self, msg, t_s: float) -> None:
+        """A valid setpoint from ``msg``'s sender was taken: it owns (or keeps) the stream."""
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if self.owner is None or self.owner.src != src:
             self.owner = OffboardOwner(src, t_s)
         else:
-            owner.last_t_s = t_s
-        return True
+            self.owner.last_t_s = t_s
 
 
 def refused_counts(gate: TrustGate, signing_counters) -> dict[str, int]:

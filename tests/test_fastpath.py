@@ -31,7 +31,8 @@ def sender(sysid=1, compid=1, seq=0) -> mavlink.MAVLink:
 
 @given(st.binary(max_size=300))
 def test_crc_is_pymavlinks(data):
-    assert fp.x25_crc(data) == mavcrc.x25crc(data).crc
+    assert fp.x25_crc(data) == mavcrc.x25crc_slow(data).crc
+    assert fp.x25_crc_table(data) == mavcrc.x25crc_slow(data).crc
 
 
 @settings(max_examples=300)

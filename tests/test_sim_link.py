@@ -22,7 +22,8 @@ import pytest
 from sim_bridge.client import M, MavClient, px4_mode
 
 ROOT = Path(__file__).resolve().parents[1]
-X500 = (ROOT / "configs" / "x500.toml").read_text()
+# The vehicle file without its own [sim] table: each test states the plant it wants.
+X500 = (ROOT / "configs" / "x500.toml").read_text().split("\n[sim]")[0] + "\n"
 
 
 class Sim:

@@ -45,7 +45,7 @@ def poll(fn, timeout_s: float, every_s: float = 0.05):
 def sim_on_port(tmp_path):
     port = free_udp_port()
     cfg = tmp_path / "x500.toml"
-    cfg.write_text((ROOT / "configs" / "x500.toml").read_text()
+    cfg.write_text((ROOT / "configs" / "x500.toml").read_text().split("\n[sim]")[0]
                    + "\n[sim]\nestimator_settle = 0.5\nhome = [47.397742, 8.545594, 488.0]\n"
                      "[sim.params]\nMPC_LAND_SPEED = 1.5\nCOM_DISARM_LAND = 1.0\n")
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge", "--config", str(cfg), "--speed", "2",

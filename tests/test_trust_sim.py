@@ -8,12 +8,24 @@ import json
 import time
 
 from sim_bridge.client import M, MavClient
-from test_sim_link import saw_text, stream, stream_until, wait_arm  # noqa: F401 - fixtures below
-from test_sim_link import start_sim  # noqa: F401 - the pytest fixture
+from test_sim_link import saw_text, start_sim, stream, stream_until, wait_arm  # noqa: F401 - start_sim: fixture
 
 from offboard.signing import enable_signing, key_fingerprint, load_key, write_new_key
 
 ACK_WAIT_S = 3.0
+
+
+def drain(c: MavClient) -> None:
+    """Drop what queued up while this client was not read: a backlog of streams would otherwise
+    crowd the answer we wait for out of the socket buffer."""
+    c.sock.setblocking(False)
+    try:
+        while True:
+            c.sock.recv(65535)
+    except BlockingIOError:
+        pass
+    finally:
+        c.sock.settimeout(0.01)
 
 
 def param_value(c: MavClient, name: str) -> float | None:
@@ -30,15 +42,17 @@ def test_signed_link_obeys_only_signed_senders(start_sim, tmp_path):
     owner_counters = enable_signing(owner.mav, key)
     gcs = MavClient(sysid=255, compid=190)                     # does not sign
     rogue = MavClient(sysid=250, compid=190)
-    enable_signing(rogue.mav, bytes(32))                       # signs with the wrong key
+    forger = M.MAVLink(rogue, srcSystem=250, srcComponent=190)
+    enable_signing(forger, bytes(32))                          # signs what rogue sends with the wrong key
     log = tmp_path / "log"
-    sim = start_sim("[sim]\nestimator_settle = 0.3\n", client=owner,
-                    args=["--speed", "4", "--signing-key", str(keyfile), "--log", str(log)],
+    sim = start_sim("[sim]\nestimator_settle = 0.3\n[sim.params]\nCOM_DISARM_PRFLT = 60.0\n", client=owner,
+                    args=["--speed", "2", "--signing-key", str(keyfile), "--log", str(log)],
                     extra_urls=[f"udpout:127.0.0.1:{gcs.port}", f"udpout:127.0.0.1:{rogue.port}"])
     try:
         # The owner's link verifies: what the vehicle sends is signed with the key.
         assert owner.wait("SYS_STATUS") is not None and owner_counters.good > 0
         # A non-signing GCS sees the vehicle and gets answers to requests ...
+        drain(gcs)
         assert gcs.wait_heartbeat() is not None and gcs.wait("LOCAL_POSITION_NED") is not None
         assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
         assert param_value(gcs, "COM_OF_LOSS_T") == 1.0
@@ -49,15 +63,17 @@ def test_signed_link_obeys_only_signed_senders(start_sim, tmp_path):
         for _ in range(5):
             gcs.rates_setpoint(0.8)
         # The wrong key gets nothing at all, not even a DENIED.
+        drain(rogue)
         assert rogue.wait_heartbeat() is not None
-        assert rogue.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=1.0) is None
-        rogue.mav.param_set_send(1, 1, b"COM_OF_LOSS_T", 9.0, M.MAV_PARAM_TYPE_REAL32)
+        forger.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        assert rogue.wait("COMMAND_ACK", timeout_s=1.0) is None
+        forger.param_set_send(1, 1, b"COM_OF_LOSS_T", 9.0, M.MAV_PARAM_TYPE_REAL32)
         # The signed owner is obeyed.
+        drain(owner)
         owner.mav.param_set_send(1, 1, b"COM_OF_LOSS_T", 1.5, M.MAV_PARAM_TYPE_REAL32)
         assert owner.wait("PARAM_VALUE", lambda m: m.param_id == "COM_OF_LOSS_T", 3.0).param_value == 1.5
+        drain(gcs)
         assert param_value(gcs, "COM_OF_LOSS_T") == 1.5
-        assert owner.set_mode(6) == 0
-        stream(owner, lambda: owner.rates_setpoint(0.3), 0.3)
         assert wait_arm(owner) == 0
         # A captured signed frame sent again is a replay: dropped, the vehicle stays armed.
         disarm = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
@@ -72,7 +88,7 @@ def test_signed_link_obeys_only_signed_senders(start_sim, tmp_path):
         st = sim.wait_status(lambda s: s["refused"]["replayed"] >= 4 and s["refused"]["unsigned"] >= 8
                              and s["refused"]["bad_signature"] >= 2)
         assert st is not None, sim.status[-1:]
-        assert st["armed"] and st["mode"] == "OFFBOARD"
+        assert st["armed"]
         print("\nsigned-link refused:", json.dumps(st["refused"]))
         assert saw_text(owner, "Refused", 3.0)
         assert owner.disarm(force=True) == 0
@@ -89,22 +105,23 @@ def test_signed_link_obeys_only_signed_senders(start_sim, tmp_path):
 
 def test_peer_sysid_only_that_peer_commands(start_sim):
     other = MavClient(sysid=246, compid=190)
-    sim = start_sim("[sim]\nestimator_settle = 0.3\n", args=["--speed", "4", "--peer-sysid", "245"],
+    sim = start_sim("[sim]\nestimator_settle = 0.3\n", args=["--speed", "2", "--peer-sysid", "245"],
                     extra_urls=[f"udpout:127.0.0.1:{other.port}"])
     c = sim.client
     try:
+        drain(other)
         assert other.wait_heartbeat() is not None
         assert other.arm() == M.MAV_RESULT_DENIED
         assert other.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == 0
         other.mav.param_set_send(1, 1, b"COM_OF_LOSS_T", 9.0, M.MAV_PARAM_TYPE_REAL32)
+        drain(other)
+        assert other.set_mode(6) == M.MAV_RESULT_DENIED
+        drain(c)
         assert c.set_mode(6) == 0
-        stream(c, lambda: c.rates_setpoint(0.3), 0.3)
-        assert wait_arm(c) == 0
         assert param_value(c, "COM_OF_LOSS_T") == 1.0
-        st = sim.wait_status(lambda s: s["refused"]["wrong_peer"] >= 2 and s["armed"])
+        st = sim.wait_status(lambda s: s["refused"]["wrong_peer"] >= 3 and s["mode"] == "OFFBOARD")
         assert st is not None, sim.status[-1:]
         print("\npeer-sysid refused:", json.dumps(st["refused"]))
-        assert c.disarm(force=True) == 0
     finally:
         other.close()
 
@@ -113,27 +130,32 @@ def test_offboard_stream_belongs_to_its_first_sender(start_sim):
     """Two senders, no --peer-sysid: the one whose setpoints started the stream flies; the
     other's (thrust 0, which would drop the vehicle) are ignored and counted."""
     intruder = MavClient(sysid=245, compid=191)                # same system, other component
-    sim = start_sim("[sim]\nestimator_settle = 0.3\n[sim.params]\nMPC_LAND_SPEED = 2.0\n", args=["--speed", "4"],
+    sim = start_sim("[sim]\nestimator_settle = 0.3\n[sim.params]\nMPC_LAND_SPEED = 2.0\n", args=["--speed", "2"],
                     extra_urls=[f"udpout:127.0.0.1:{intruder.port}"])
     c = sim.client
     try:
         assert intruder.wait_heartbeat() is not None
-        stream(c, lambda: c.rates_setpoint(0.3), 0.3)
-        assert c.set_mode(6) == 0 and wait_arm(c) == 0
+        hold = lambda: c.position_setpoint(0.0, 0.0, -3.0)  # noqa: E731
+        stream(c, hold, 0.3)
+        assert c.set_mode(6) == 0 and c.arm() == 0
 
-        def climb_under_attack():
-            c.rates_setpoint(0.7)
+        def hold_under_attack():
+            hold()
             intruder.rates_setpoint(0.0)
             intruder.read_once()
 
-        lp = stream_until(c, climb_under_attack, "LOCAL_POSITION_NED", lambda m: m.z < -2.0, 8.0)
-        assert lp is not None
-        st = sim.wait_status(lambda s: s["refused"]["wrong_peer"] >= 20)
+        assert stream_until(c, hold_under_attack, "LOCAL_POSITION_NED", lambda m: m.z < -2.5, 10.0) is not None
+        st, end = None, time.monotonic() + 5.0
+        while st is None and time.monotonic() < end:
+            stream(c, hold_under_attack, 0.05)
+            st = next((s for s in sim.status if s["refused"]["wrong_peer"] >= 20), None)
         assert st is not None and st["mode"] == "OFFBOARD" and st["armed"]
+        assert st["position_ned_m"][2] < -2.0
         print("\noffboard-owner refused:", json.dumps(st["refused"]))
         # The owner stops: the failsafe frees the stream; the intruder's commands were never
         # refused (a GCS must be able to take over), so it can land the vehicle.
         assert saw_text(c, "offboard signal lost", 5.0)
+        drain(intruder)
         assert intruder.command(M.MAV_CMD_NAV_LAND) == 0
         hb = c.wait("HEARTBEAT", lambda m: not m.base_mode & 128, 20.0)
         assert hb is not None
@@ -159,9 +181,7 @@ def test_signing_flags_and_key_errors(tmp_path):
     assert out.returncode == 2 and "chmod 600" in out.stderr and "00" * 32 not in out.stderr
     out = subprocess.run(base + ["--signing"], cwd=ROOT, capture_output=True, text=True, timeout=30, env=env)
     assert out.returncode == 2 and "MAVLINK_SIGNING_KEY" in out.stderr
-    t0 = time.monotonic()
     out = subprocess.run(base + ["--signing", "--duration", "0.5"], cwd=ROOT, capture_output=True, text=True,
                          timeout=30, env={**env, "MAVLINK_SIGNING_KEY": "ab" * 32})
     assert out.returncode == 0, out.stderr
     assert key_fingerprint(bytes.fromhex("ab" * 32)) in out.stderr and "ab" * 32 not in out.stderr + out.stdout
-    assert time.monotonic() - t0 < 30

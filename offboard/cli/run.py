@@ -30,6 +30,25 @@ examples:
   offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --link mavsdk --mode attitude
   offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --trajectory path.toml
 
+trust (see docs/flight.md "Trust"):
+  --signing-key FILE   MAVLink 2 signing with the 32-byte key in FILE (64 hex digits, mode 0600;
+                       make one with: offboard keygen FILE, give the same file to the vehicle /
+                       sim-bridge --signing-key FILE). --signing takes the key from
+                       $MAVLINK_SIGNING_KEY instead. Everything sent is signed; no state, HEARTBEAT
+                       or ACK is taken from an unsigned, wrongly signed or replayed frame. Only the
+                       key's fingerprint is ever printed or logged.
+  Signed or not, only the vehicle (the first vehicle HEARTBEAT's system and component, or
+  --target-system) is listened to; frames from anyone else are ignored and counted (wrong_peer).
+  Refused frames are counted by kind ("refused" in --json and result.json) and logged (events.csv,
+  kind "trust") at most once a second.
+
+broken links:
+  --reconnect N        after a link failsafe (stale state, lost HEARTBEAT: exit 5 or 6) wait,
+                       commanding nothing, for the vehicle to come back landed and disarmed (its
+                       own failsafe lands it), then fly the whole sequence again from the ground;
+                       at most N times, each wait at most --reconnect-wait-s (default 60 s).
+  Example: offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --reconnect 3
+
 exit status: 0 complete, 2 bad configuration, 3 no vehicle heartbeat, 4 a command refused,
 5 stale state, 6 vehicle lost, 7 envelope breach, 8 NaN, 9 the vehicle left OFFBOARD,
 130 interrupted.
@@ -72,6 +91,15 @@ def register(subparsers) -> None:
     p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
     p.add_argument("--target-system", type=int, help="vehicle system id (default: the first vehicle heard)")
     p.add_argument("--log-dir", help="log directory (default logs/flight-YYYYmmdd-HHMMSS)")
+    sig = p.add_mutually_exclusive_group()
+    sig.add_argument("--signing-key", metavar="FILE",
+                     help="sign and verify MAVLink 2 with the key in FILE (mode 0600; see below)")
+    sig.add_argument("--signing", action="store_true",
+                     help="the same with the key from $MAVLINK_SIGNING_KEY (64 hex digits)")
+    p.add_argument("--reconnect", type=int, default=0, metavar="N",
+                   help="fly again after a broken link, up to N times (default 0: exit instead)")
+    p.add_argument("--reconnect-wait-s", type=float, default=60.0, metavar="S",
+                   help="how long each reconnect waits for the vehicle (default 60 s)")
     add_flight_arguments(p)
     p.set_defaults(func=main)
 
@@ -134,40 +162,66 @@ def default_log_dir() -> Path:
 
 
 def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_state: bool,
-        link_kwargs: dict | None = None, echo=None, install_signals: bool = True):
-    """Open the log and the link, fly, close both; returns the FlightResult."""
+        link_kwargs: dict | None = None, echo=None, install_signals: bool = True,
+        reconnect: int = 0, reconnect_wait_s: float = 60.0):
+    """Open the log and the link, fly (again after a broken link, up to ``reconnect`` times),
+    close both; returns the FlightResult. ``link_kwargs`` may hold ``signing_key`` (bytes)."""
     from ..flight import ExitReason, Flight, Interrupt
     from ..link import open_link
     from ..logs import FlightLog, write_atomic
+    from ..reconnect import Session
+    from ..signing import key_fingerprint
 
+    link_kwargs = dict(link_kwargs or {})
+    key = link_kwargs.get("signing_key")
+    say_echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     log = FlightLog(log_dir, controller=setup.controller,
                     meta={"config": str(setup.cfg.path), "connect": connect, "link": backend,
-                          "trajectory": setup.trajectory, "sync": "state" if sync_state else "timer"})
+                          "trajectory": setup.trajectory, "sync": "state" if sync_state else "timer",
+                          "signing": key_fingerprint(key) if key else "off"})
+    del key
+    t_log0 = time.monotonic()
+
+    def say(kind: str, message: str) -> None:
+        say_echo(f"offboard: {message}")
+        log.record_event(time.monotonic() - t_log0, kind, message)
+
     link = None
     result = None
     try:
-        link = open_link(backend, connect, on_frame=log.record_mavlink, **(link_kwargs or {}))
-        flight = Flight(link, setup.controller, setup.fc, setup.trajectory, setup.rate_hz,
-                        sync_state=sync_state, log=log,
-                        trajectory_options=setup.fc.options_for(setup.trajectory), echo=echo)
+        link = open_link(backend, connect, on_frame=log.record_mavlink,
+                         on_notice=lambda line: say("trust", line), **link_kwargs)
+        link_kwargs.pop("signing_key", None)
+
+        def make_flight(connected: bool) -> Flight:
+            f = Flight(link, setup.controller, setup.fc, setup.trajectory, setup.rate_hz,
+                       sync_state=sync_state, log=log,
+                       trajectory_options=setup.fc.options_for(setup.trajectory), echo=echo,
+                       connected=connected)
+            f._t_wall0 = t_log0     # one time base in events.csv across reconnects
+            return f
+
+        session = Session(link, make_flight, reconnect, reconnect_wait_s, say)
         old = {}
         if install_signals:
             def on_signal(signum, frame):
-                flight.request_stop()
+                session.request_stop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old[sig] = signal.signal(sig, on_signal)
         try:
-            result = flight.run()
+            result = session.run()
         except Interrupt:
             # An interrupt outside the flight's own handling (before it started or while it
             # was wrapping up): nothing more is commanded.
-            result = flight.result
+            result = session.flight.result
             if result.reason.code == 0:
                 result.reason, result.detail = ExitReason.INTERRUPTED, "interrupted"
         finally:
             for sig, h in old.items():
                 signal.signal(sig, h)
-        log.record_event(time.monotonic() - flight._t_wall0, "result", json.dumps(result.as_dict()))
+        link.transport.refusals.flush()
+        result.counters = link.counters.as_dict()
+        log.record_event(time.monotonic() - t_log0, "result", json.dumps(result.as_dict()))
         return result
     finally:
         if link is not None:
@@ -177,13 +231,39 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
             write_atomic(Path(log_dir) / RESULT_NAME, json.dumps(result.as_dict(), indent=2) + "\n")
 
 
+def signing_key_from_args(args) -> bytes | None:
+    """The key --signing-key / --signing name (SigningKeyError says what is wrong), else None."""
+    from ..signing import KEY_ENV, SigningKeyError, load_key
+    if getattr(args, "signing_key", None):
+        return load_key(args.signing_key)
+    if getattr(args, "signing", False):
+        key = load_key(None)
+        if key is None:
+            raise SigningKeyError(f"--signing needs ${KEY_ENV} (64 hex digits); or use --signing-key FILE")
+        return key
+    return None
+
+
 def main(args) -> int:
+    from ..signing import SigningKeyError, key_fingerprint
     setup = setup_flight(args)
+    if args.reconnect < 0 or not args.reconnect_wait_s > 0:
+        raise ConfigError(setup.cfg.path, "--reconnect", "N must be >= 0 and --reconnect-wait-s > 0")
+    try:
+        key = signing_key_from_args(args)
+    except (SigningKeyError, OSError) as e:
+        print(f"offboard: signing key: {e}", file=sys.stderr)
+        return 2
     log_dir = Path(args.log_dir) if args.log_dir else default_log_dir()
     link_kwargs = {"baud": args.baud}
     if args.target_system is not None:
         link_kwargs["target_system"] = args.target_system
-    result = fly(setup, args.connect, args.link, log_dir, args.sync == "state", link_kwargs)
+    if key is not None:
+        link_kwargs["signing_key"] = key
+        print(f"offboard: signing on, key fingerprint {key_fingerprint(key)}", file=sys.stderr)
+        del key
+    result = fly(setup, args.connect, args.link, log_dir, args.sync == "state", link_kwargs,
+                 reconnect=args.reconnect, reconnect_wait_s=args.reconnect_wait_s)
     if args.json:
         out = result.as_dict()
         out["log_dir"] = str(log_dir)

@@ -78,13 +78,17 @@ class LinkCounters:
     acks_received: int = 0
     backend_resends_suppressed: int = 0   # MAVSDK's own 20 Hz re-sends we kept off the wire
     wrong_peer: int = 0              # good frames from another system/component than the vehicle, ignored
+    wrong_address: int = 0           # UDP datagrams from another address while the vehicle talks, unparsed
+    udp_filter_connects: int = 0     # times the socket was connected to the vehicle (kernel drops the rest)
+    udp_filter_releases: int = 0     # times it was opened to everyone again (the vehicle went quiet)
     out_of_order: int = 0            # state older than the newest already taken (reordered, duplicated)
     signing: Any = None              # offboard.signing.SigningCounters when signing is on
     by_type: dict[str, int] = field(default_factory=dict)
 
     def refused(self) -> dict[str, int]:
         """Frames refused by kind (signing kinds only when signing is on)."""
-        out = {"wrong_peer": self.wrong_peer, "not_finite": self.rx_rejected, "garbage": self.rx_bad}
+        out = {"wrong_peer": self.wrong_peer, "wrong_address": self.wrong_address,
+               "not_finite": self.rx_rejected, "garbage": self.rx_bad}
         if self.signing is not None:
             s = self.signing
             out.update(unsigned=s.unsigned, bad_signature=s.bad_signature, replayed=s.replayed)

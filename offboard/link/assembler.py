@@ -24,6 +24,9 @@ from ..state import VehicleState
 # ATTITUDE is used only while ATTITUDE_QUATERNION has not been seen for this long (s): both
 # carry the same estimate and taking both would count one measurement twice.
 PREFERRED_SOURCE_HOLD_S = 0.5
+# A part older than the newest taken by less than this (s, vehicle clock) arrived out of order
+# (a jittery or duplicating link) and is dropped; a bigger step back is a vehicle that rebooted.
+REORDER_WINDOW_S = 1.0
 MAV_FRAME_BODY_FRD = 12
 
 
@@ -55,6 +58,7 @@ class StateAssembler:
         self._quat_source_t = -math.inf
         self._lpn_t = -math.inf
         self.rejected = 0                # messages with NaN/inf fields, dropped
+        self.out_of_order = 0            # parts older than the newest taken, dropped
 
     # --- feeding (receive thread) --------------------------------------------------------
 
@@ -71,6 +75,9 @@ class StateAssembler:
             if quaternion:
                 self._quat_source_t = now
             elif now - self._quat_source_t < PREFERRED_SOURCE_HOLD_S:
+                return
+            if self._att_n and 0.0 < self._att_vt - float(vehicle_time_s) < REORDER_WINDOW_S:
+                self.out_of_order += 1
                 return
             self._quat = q / np.linalg.norm(q)
             self._rates = w
@@ -99,6 +106,9 @@ class StateAssembler:
             if not from_odometry:
                 self._lpn_t = now
             elif now - self._lpn_t < PREFERRED_SOURCE_HOLD_S:
+                return
+            if self._pos_n and 0.0 < self._pos_vt - float(vehicle_time_s) < REORDER_WINDOW_S:
+                self.out_of_order += 1
                 return
             self._pos, self._vel = p, v
             self._pos_t, self._pos_vt = now, float(vehicle_time_s)

@@ -44,12 +44,22 @@ def _crc_table() -> tuple[int, ...]:
 _TABLE = _crc_table()
 
 
-def x25_crc(data: bytes, crc: int = 0xFFFF) -> int:
-    """MAVLink's CRC-16/MCRF4XX (X.25) over ``data``, continuing from ``crc``."""
+def x25_crc_table(data: bytes, crc: int = 0xFFFF) -> int:
+    """MAVLink's CRC-16/MCRF4XX (X.25) over ``data``, continuing from ``crc`` (pure Python)."""
     t = _TABLE
     for b in data:
         crc = (crc >> 8) ^ t[(crc ^ b) & 0xFF]
     return crc
+
+
+try:  # pymavlink's own accelerator (a dependency of pymavlink 2.4.50), when installed
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+
+    def x25_crc(data: bytes, crc: int = 0xFFFF) -> int:
+        """MAVLink's CRC-16/MCRF4XX (X.25) over ``data``, continuing from ``crc``."""
+        return _mcrf4xx(bytes(data), crc)
+except ImportError:  # pragma: no cover - depends on the environment
+    x25_crc = x25_crc_table
 
 
 def frame_crc(header_and_payload: bytes, crc_extra: int) -> int:

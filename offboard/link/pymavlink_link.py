@@ -38,6 +38,7 @@ class PymavlinkLink:
     def counters(self) -> LinkCounters:
         c = self.transport.counters
         c.rx_rejected = max(c.rx_rejected, self.assembler.rejected)
+        c.out_of_order = self.assembler.out_of_order
         return c
 
     # --- lifecycle -------------------------------------------------------------------------

@@ -18,6 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from . import CommandResult, FrameSink, LinkCounters, LinkError, NoHeartbeatError, VehicleStatus, normalize_url  # noqa: E402
 from ..signing import enable_signing  # noqa: E402
+from .datagram import DatagramFramer  # noqa: E402
 from .trust import RefusalReporter  # noqa: E402
 from .px4 import (MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER,  # noqa: E402
                   MAV_TYPE_ONBOARD_CONTROLLER, MODE_FLAG_SAFETY_ARMED, Px4Mode,
@@ -60,6 +61,7 @@ class Transport:
         self._signing_key = signing_key
         self._signing_link_id = signing_link_id
         self.refusals = RefusalReporter(self.counters, on_notice)
+        self._framer: DatagramFramer | None = None
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -78,6 +80,8 @@ class Transport:
             self.counters.signing = enable_signing(self._conn.mav, self._signing_key,
                                                    self._signing_link_id, allow_unsigned=lambda _id: False)
             self._signing_key = None     # kept by pymavlink's signing state only
+        if DatagramFramer.applies_to(self._conn):
+            self._framer = DatagramFramer(self._conn, self._on_truncated, self._on_foreign, self.counters)
         for target, name in ((self._rx_loop, "mavlink-rx"), (self._hb_loop, "mavlink-hb")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -172,11 +176,21 @@ class Transport:
                 self.counters.wrong_peer += 1     # not our vehicle: no handler sees it
                 self.refusals.poke()
                 continue
+            if self._framer is not None and self.from_vehicle(msg):
+                self._framer.vehicle_seen()       # replies go to the vehicle's address only
             for h in self.handlers:
                 try:
                     h(msg)
                 except (ValueError, TypeError, AttributeError, IndexError):
                     self.counters.rx_rejected += 1
+
+    def _on_foreign(self) -> None:
+        self.counters.wrong_address += 1
+        self.refusals.poke()
+
+    def _on_truncated(self, n_bytes: int) -> None:
+        self.counters.rx_bad += 1
+        self.refusals.poke()
 
     def from_vehicle(self, msg) -> bool:
         return (self.target_system is not None and msg.get_srcSystem() == self.target_system

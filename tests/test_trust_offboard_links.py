@@ -1,0 +1,245 @@
+"""Broken links and killed processes between offboard and sim-bridge (real UDP, real processes).
+
+Scenarios, flown side by side by one module fixture (each has its own simulator, ports and log)
+and checked by one test each:
+
+* ``lossy``: the FaultRelay loses 20 % of the datagrams each way and adds up to 20 ms jitter
+  (which reorders the 100 Hz streams); the figure-8 is flown to the end within a stated bound.
+* ``cut``: a 3 s cut mid-flight; sim-bridge fails safe after its offboard-loss timeout, offboard
+  stops and reports, and with ``--reconnect`` flies the whole sequence again once the link is back.
+* ``killed``: ``offboard run --reconnect 1`` as a user runs it; sim-bridge is killed with SIGKILL
+  mid-flight and restarted on the same port; offboard finds it again and flies; then SIGTERM of
+  offboard during that flight: an orderly landing, exit 130, logs that parse (tlog, CSV).
+
+The simulators run in real time: the vehicle must act on its own while the link is down, and a
+lockstep simulator stops with the setpoint stream. Bounds are measured figures with margin.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+from fault_relay import FaultRelay, Faults
+from offboard.flight import ExitReason
+from offboard.logs import read_log
+from test_flight_sim import FAST_FAILSAFE, REPO, check_logs, free_udp_port, quick_config, wait_phase
+from test_trust_offboard_helpers import TrustSim, events, fly, result_json
+
+LOSS, JITTER_S = 0.20, 0.020
+# Measured on this machine over repeated runs (see the report): rms about 0.03 m, max about 0.09 m
+# on the lossy figure-8; the bounds leave a wide margin for a loaded CI runner.
+LOSSY_RMS_BOUND_M, LOSSY_MAX_BOUND_M = 0.15, 0.40
+
+
+def _wait_event(log_dir: Path, kind: str, timeout_s: float, after: int = 0) -> bool:
+    """Until events.csv has more than ``after`` rows of ``kind``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if sum(1 for e in events(log_dir) if e[1] == kind) > after:
+                return True
+        except (FileNotFoundError, ValueError, IndexError):
+            pass
+        time.sleep(0.01)
+    return False
+
+
+def _status_after(sim, start: int, pred, timeout_s: float) -> dict | None:
+    """The first status line from index ``start`` on that satisfies ``pred`` (None at the deadline)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for d in sim.lines[start:]:
+            if pred(d):
+                return d
+        time.sleep(0.02)
+    return None
+
+
+def _lossy(tmp: Path) -> dict:
+    # A lost HEARTBEAT is 20 % likely: at 1 Hz, 6 s without one is 0.2^6 = 6e-5 likely per second.
+    cfg = quick_config(tmp, heartbeat_timeout_s=6.0)
+    client_port = free_udp_port()
+    relay = FaultRelay(client_port, seed=6).start()
+    relay.to_client = Faults(loss=LOSS, jitter_s=JITTER_S)
+    relay.to_vehicle = Faults(loss=LOSS, jitter_s=JITTER_S)
+    sim = TrustSim(cfg, relay.vehicle_port, [], lockstep=False, log_path=tmp / "sim.log")
+    try:
+        r = fly(cfg, client_port, tmp / "log", mode="rates", trajectory="figure8")
+        down = sim.wait_status(lambda d: d["landed"] and not d["armed"], 10.0)
+        return {"r": r, "down": down, "relay": relay.stats, "log": tmp / "log"}
+    finally:
+        sim.stop()
+        relay.close()
+
+
+def _cut(tmp: Path) -> dict:
+    cfg = quick_config(tmp, options={"hover": {"duration_s": 3.0}}, sim=FAST_FAILSAFE)
+    client_port = free_udp_port()
+    relay = FaultRelay(client_port, seed=3).start()
+    sim = TrustSim(cfg, relay.vehicle_port, [], lockstep=False, log_path=tmp / "sim.log")
+    log_dir = tmp / "log"
+    try:
+        box: dict = {}
+        th = threading.Thread(target=lambda: box.update(r=fly(cfg, client_port, log_dir, reconnect=1,
+                                                              reconnect_wait_s=30.0)))
+        th.start()
+        tracking = wait_phase(log_dir, "track", 30.0)
+        t_cut = time.monotonic()
+        n_lines = len(sim.lines)
+        relay.cut(3.0)
+        noticed = _wait_event(log_dir, "failsafe", 5.0)
+        t_noticed = time.monotonic() - t_cut
+        sim_failsafe = _status_after(sim, n_lines, lambda d: d["failsafe"], 5.0)
+        t_sim_failsafe = time.monotonic() - t_cut
+        th.join(60.0)
+        return {"r": box.get("r"), "tracking": tracking, "noticed": noticed, "t_noticed_s": t_noticed,
+                "sim_failsafe": sim_failsafe, "t_sim_failsafe_s": t_sim_failsafe, "alive": th.is_alive(),
+                "down": sim.wait_status(lambda d: d["landed"] and not d["armed"], 10.0), "log": log_dir,
+                "relay": relay.stats}
+    finally:
+        sim.stop()
+        relay.close()
+
+
+def _killed(tmp: Path) -> dict:
+    cfg = quick_config(tmp, options={"hover": {"duration_s": 30.0}})
+    port = free_udp_port()
+    log_dir = tmp / "log"
+    sims = [TrustSim(cfg, port, [], lockstep=False, log_path=tmp / "sim0.log")]
+    proc = subprocess.Popen([sys.executable, "-m", "offboard", "run", "--config", str(cfg),
+                             "--connect", f"udpin:127.0.0.1:{port}", "--trajectory", "hover", "--mode", "rates",
+                             "--sync", "state", "--reconnect", "1", "--reconnect-wait-s", "30",
+                             "--log-dir", str(log_dir), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    out = {"log": log_dir}
+    try:
+        out["tracking"] = wait_phase(log_dir, "track", 30.0)
+        sims[0].kill()                                   # SIGKILL
+        t_kill = time.monotonic()
+        out["noticed"] = _wait_event(log_dir, "failsafe", 5.0)
+        out["t_noticed_s"] = time.monotonic() - t_kill
+        # The logs as they are while offboard runs on: everything up to the kill parses.
+        out["csv_rows_after_kill"] = len(read_log(log_dir))
+        sims.append(TrustSim(cfg, port, [], lockstep=False, log_path=tmp / "sim1.log"))
+        t_restart = time.monotonic()
+        out["refound"] = _wait_track_again(log_dir, 30.0)
+        out["t_refound_s"] = time.monotonic() - t_restart
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+        out.update(code=proc.returncode, stdout=stdout, stderr=stderr)
+        out["down"] = sims[1].wait_status(lambda d: d["landed"] and not d["armed"], 10.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for s in sims:
+            s.stop()
+    return out
+
+
+def _wait_track_again(log_dir: Path, timeout_s: float) -> bool:
+    """Until the second flight is on its trajectory (two 'track' phases in events.csv)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if sum(1 for e in events(log_dir) if e[1] == "phase" and e[2] == "track") >= 2:
+                return True
+        except (FileNotFoundError, ValueError, IndexError):
+            pass
+        time.sleep(0.02)
+    return False
+
+
+@pytest.fixture(scope="module")
+def scenarios(tmp_path_factory):
+    todo = {"lossy": _lossy, "cut": _cut, "killed": _killed}
+    out: dict = {}
+    dirs = {name: tmp_path_factory.mktemp(name) for name in todo}   # not from the threads: it races
+
+    def run(name):
+        try:
+            out[name] = todo[name](dirs[name])
+        except Exception as e:  # reported by the test that reads this scenario
+            out[name] = {"error": repr(e)}
+
+    threads = [threading.Thread(target=run, args=(n,)) for n in todo]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120.0)
+    return out
+
+
+def _get(scenarios, name) -> dict:
+    d = scenarios.get(name)
+    assert d is not None and "error" not in d, d
+    return d
+
+
+def test_twenty_percent_loss_and_jitter_still_fly_the_figure8(scenarios):
+    d = _get(scenarios, "lossy")
+    r = d["r"]
+    assert r.reason is ExitReason.COMPLETE, r.detail
+    c = r.counters
+    print(f"\nmeasured lossy figure-8 (loss {LOSS:.0%} each way, jitter {JITTER_S * 1e3:.0f} ms): rms "
+          f"{r.track_rms_m:.4f} m max {r.track_max_m:.4f} m tilt {r.max_tilt_deg:.1f} deg; relay {d['relay']}; "
+          f"out_of_order {c['out_of_order']} skipped {r.timing['skipped_no_fresh_state']}")
+    assert r.track_rms_m < LOSSY_RMS_BOUND_M and r.track_max_m < LOSSY_MAX_BOUND_M
+    assert r.in_envelope
+    rs = d["relay"]
+    assert rs.to_client.dropped > 100 and rs.to_vehicle.dropped > 100     # the faults were real
+    assert c["out_of_order"] > 0                                            # and reordered the streams
+    assert d["down"]
+    check_logs(d["log"])
+
+
+def test_a_three_second_cut_fails_safe_then_offboard_reconnects_and_flies_again(scenarios):
+    d = _get(scenarios, "cut")
+    assert d["tracking"] and d["noticed"], d
+    print(f"\nmeasured cut: offboard noticed after {d['t_noticed_s']:.2f} s; sim-bridge's status showed its "
+          f"failsafe {d['t_sim_failsafe_s']:.2f} s after the cut (COM_OF_LOSS_T "
+          f"{FAST_FAILSAFE['params']['COM_OF_LOSS_T']} s; status lines come once a second)")
+    assert d["sim_failsafe"], "sim-bridge never failed safe"
+    assert not d["alive"]
+    r = d["r"]
+    assert r.reason is ExitReason.COMPLETE, r.detail                 # the second flight
+    assert len(r.attempts) == 1 and r.attempts[0]["reason"] == "STALE_STATE", r.attempts
+    assert "track" in r.attempts[0]["phases"]
+    assert [p for p, _ in r.phases][-1] == "done"
+    kinds = [e[1] for e in events(d["log"])]
+    assert kinds.count("reconnect") == 2 and kinds.count("exit") == 2   # lost, waited, back; two flights
+    assert d["down"]
+    res = result_json(d["log"])
+    assert res["reason"] == "COMPLETE" and res["attempts"][0]["reason"] == "STALE_STATE"
+
+
+def test_kill_9_of_sim_bridge_is_noticed_and_a_restarted_one_is_found_then_sigterm_lands(scenarios):
+    d = _get(scenarios, "killed")
+    assert d["tracking"] and d["noticed"], d
+    print(f"\nmeasured kill -9: noticed after {d['t_noticed_s']:.2f} s (heartbeat_timeout_s 3, "
+          f"state_max_age_s 0.25); restarted sim-bridge flying again after {d['t_refound_s']:.2f} s")
+    assert d["csv_rows_after_kill"] > 50                 # the log written up to the kill parses
+    assert d["refound"], d.get("stderr")
+    assert d["code"] == ExitReason.INTERRUPTED.code, d["stderr"]
+    result = json.loads(d["stdout"])
+    assert result["reason"] == "INTERRUPTED"
+    assert result["attempts"][0]["reason"] in ("STALE_STATE", "VEHICLE_LOST")
+    assert [p["phase"] for p in result["phases"]][-4:] == ["land", "touchdown", "disarm", "done"]
+    assert d["down"]
+    data = check_logs(d["log"])                          # tlog (pymavlink) and CSV parse whole
+    assert len(data) > d["csv_rows_after_kill"]
+    mlog = mavutil.mavlink_connection(str(d["log"] / "flight.tlog"), dialect="common")
+    boots = []
+    while (m := mlog.recv_match(type="HEARTBEAT")) is not None:
+        if m.get_srcSystem() == 1 and m.type != 18:
+            boots.append(m)
+    mlog.close()
+    assert len(boots) >= 4                                 # heartbeats of both simulator processes

@@ -1,0 +1,152 @@
+"""A soak of sim-bridge: lockstep (faster than real time), signed, minutes of simulated flight
+through the fault relay with periodic loss, jitter, duplication, reordering and cuts. Memory
+(VmRSS) and open files (/proc/PID/fd) at start and end must not grow.
+
+Short form in CI (SOAK_SECONDS, simulated seconds, default 120: about 10-15 s of wall time);
+the long form is the same test with a longer simulated flight, e.g.
+
+    SOAK_SECONDS=3600 .venv/bin/pytest -s tests/test_trust_sim_soak.py    # a simulated hour
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from fault_relay import FaultRelay, Faults
+from offboard.signing import enable_signing, load_key, write_new_key
+from sim_bridge.client import MavClient
+from test_sim_link import ROOT, X500
+from test_trust_sim_fuzz import vm_rss_kb
+
+SOAK_SIM_S = float(os.environ.get("SOAK_SECONDS", "120"))
+STEP_MS = 50                # a 20 Hz position-setpoint stream
+CYCLE_S = 30.0              # the fault schedule repeats every CYCLE_S of simulated time
+WARM_S = 10.0               # memory and files are measured from here on
+
+
+def target_ned(t_s: float) -> tuple[float, float, float]:
+    """Climb to 3 m, then a circle of 2 m radius every 20 s (NED, m)."""
+    if t_s < 5.0:
+        return 0.0, 0.0, -3.0
+    w = 2 * math.pi / 20.0 * (t_s - 5.0)
+    return 2.0 * math.sin(w), 2.0 * (1 - math.cos(w)), -3.0
+
+
+def faults_at(t_s: float) -> str:
+    phase = t_s % CYCLE_S
+    if phase < 8.0:
+        return "loss"
+    if phase < 16.0:
+        return "dup"
+    if phase < 24.0:
+        return "clean"
+    return "cut"
+
+
+def apply_faults(relay: FaultRelay, kind: str) -> None:
+    relay.heal()
+    if kind == "loss":
+        relay.to_vehicle = Faults(loss=0.1, jitter_s=0.003)
+        relay.to_client = Faults(loss=0.1, jitter_s=0.003)
+    elif kind == "dup":
+        relay.to_vehicle = Faults(duplicate=0.2, reorder=0.1)
+        relay.to_client = Faults(duplicate=0.2, reorder=0.1)
+    elif kind == "cut":
+        relay.cut(0.3)
+
+
+def open_fds(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+STEP_STATE = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATTITUDE")
+
+
+def wait_step(c: MavClient, after_ms: int, timeout_s: float):
+    """The first state message of a step after ``after_ms``. Any of the step's messages will do:
+    on a signed link a reordered one is refused as a replay (MAVLink signing wants timestamps
+    to grow), so with jitter some of the four are lost."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        for m in c.read_once():
+            if m.get_type() in STEP_STATE and m.time_boot_ms > after_ms:
+                return m
+    return None
+
+
+def test_soak_lockstep_with_periodic_faults(tmp_path):
+    keyfile = tmp_path / "soak.key"
+    write_new_key(keyfile)
+    c = MavClient()
+    enable_signing(c.mav, load_key(keyfile))
+    relay = FaultRelay(c.port, seed=11).start()
+    cfg = tmp_path / "vehicle.toml"
+    cfg.write_text(X500 + "\n[sim]\nestimator_settle = 0.0\n[sim.params]\nMPC_XY_VEL_MAX = 3.0\n")
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge", "--config", str(cfg), "--json-status", "--lockstep",
+                             "--step-ms", str(STEP_MS), "--signing-key", str(keyfile),
+                             "--mavlink", f"udpout:127.0.0.1:{relay.vehicle_port}"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    status: list[dict] = []
+    reader = threading.Thread(target=lambda: [status.append(json.loads(x)) for x in proc.stdout], daemon=True)
+    reader.start()
+    try:
+        assert c.wait_heartbeat(20.0) is not None and c.wait("SYS_STATUS", timeout_s=20.0) is not None
+        assert c.set_mode(6) == 0
+        c.position_setpoint(*target_ned(0.0))
+        assert wait_step(c, -1, 3.0) is not None
+        assert c.arm() == 0
+        last_ms, sent, resent, worst_m = -1, 0, 0, 0.0
+        kind, start = None, None
+        wall0 = time.monotonic()
+        t_s = 0.0
+        while t_s < SOAK_SIM_S:
+            k = faults_at(t_s)
+            if k != kind:
+                apply_faults(relay, k)
+                kind = k
+            c.position_setpoint(*target_ned(t_s))
+            sent += 1
+            m = wait_step(c, last_ms, 0.01)
+            if m is None:
+                resent += 1                 # the setpoint or its state was lost: send again
+                continue
+            last_ms, t_s = m.time_boot_ms, m.time_boot_ms / 1000.0
+            lp = c.last.get("LOCAL_POSITION_NED")
+            if t_s > 8.0 and kind == "clean" and lp is not None:
+                worst_m = max(worst_m, math.dist((lp.x, lp.y, lp.z), target_ned(lp.time_boot_ms / 1000.0)))
+            if start is None and t_s >= WARM_S:
+                start = (vm_rss_kb(proc.pid), open_fds(proc.pid))
+        wall_s = time.monotonic() - wall0
+        relay.heal()
+        end = (vm_rss_kb(proc.pid), open_fds(proc.pid))
+        # Still flying the circle in OFFBOARD, signed, nothing refused but duplicates and reorders.
+        assert c.wait("HEARTBEAT", lambda m: m.base_mode & 128 and m.custom_mode == 6 << 16, 5.0) is not None
+        deadline = time.monotonic() + 5.0
+        while not status and time.monotonic() < deadline:
+            c.pump(0.1)
+        st = status[-1]
+        assert st["armed"] and not st["failsafe"] and not st["crashed"]
+        refused = st["refused"]
+        assert refused["unsigned"] == refused["bad_signature"] == refused["wrong_peer"] == 0
+        assert relay.stats.to_vehicle.duplicated > 0 and refused["replayed"] > 0   # duplicates never stepped twice
+        print(f"\nsoak: {t_s:.0f} s simulated in {wall_s:.1f} s wall (x{t_s / wall_s:.1f}); {sent} setpoints, "
+              f"{resent} resent after loss; worst tracking error on clean stretches {worst_m:.3f} m; "
+              f"VmRSS {start[0]} -> {end[0]} kB; open fds {start[1]} -> {end[1]}; relay {relay.stats}; "
+              f"refused {json.dumps(refused)}")
+        assert worst_m < 1.0
+        assert end[1] <= start[1]
+        assert end[0] - start[0] < 4096
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        relay.close()
+        c.close()
