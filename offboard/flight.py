@@ -405,11 +405,6 @@ class Flight:
                     if why:
                         self.result.in_envelope = False
                         raise _Stop(ExitReason.ENVELOPE, why)
-                    tilt = math.degrees(tilt_from_quat(state.attitude_quat))
-                    self.result.max_tilt_deg = max(self.result.max_tilt_deg, tilt)
-                    if self._phase is Phase.TRACK:
-                        e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
-                        sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
                 else:
                     ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
                     sp = idle_setpoint(self.mode, state.euler_rad[2])
@@ -422,6 +417,13 @@ class Flight:
                 except (LinkError, OSError) as e:
                     raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
                 t2 = time.perf_counter()
+                if self._phase in AIRBORNE:
+                    # Bookkeeping for the report, after the send: off the state->setpoint path.
+                    tilt = math.degrees(tilt_from_quat(state.attitude_quat))
+                    self.result.max_tilt_deg = max(self.result.max_tilt_deg, tilt)
+                    if self._phase is Phase.TRACK:
+                        e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
+                        sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
                 age = state.age_s
                 # Timing statistics are those of the flying loop; on the ground the loop is
                 # paced on purpose and the figures would say nothing about the controller.

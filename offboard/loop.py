@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import random
+from array import array
 import time
 from dataclasses import dataclass, field
 
@@ -58,10 +59,11 @@ class LoopStats:
     """Per-step timing samples (s) and counts, summarised for the report."""
 
     period_s: float
-    state_age_s: list[float] = field(default_factory=list)
-    compute_s: list[float] = field(default_factory=list)
-    send_s: list[float] = field(default_factory=list)
-    latency_s: list[float] = field(default_factory=list)   # state arrival -> setpoint sent
+    # array('d'): 8 bytes a sample, where a list of floats takes about 32.
+    state_age_s: array = field(default_factory=lambda: array("d"))
+    compute_s: array = field(default_factory=lambda: array("d"))
+    send_s: array = field(default_factory=lambda: array("d"))
+    latency_s: array = field(default_factory=lambda: array("d"))   # state arrival -> setpoint sent
     deadline_misses: int = 0          # steps whose compute + send took longer than one period
     late_ticks: int = 0               # timer ticks the loop woke up too late for (skipped)
     skipped_no_fresh_state: int = 0
@@ -87,8 +89,8 @@ class LoopStats:
         return missed
 
     def summary(self) -> dict:
-        def pct(xs: list[float], p: float) -> float | None:
-            return float(np.percentile(xs, p)) * 1e3 if xs else None
+        def pct(xs, p: float) -> float | None:
+            return float(np.percentile(np.frombuffer(xs, dtype=float), p)) * 1e3 if len(xs) else None
         return {
             "steps": self.steps,
             "latency_ms_p50": pct(self.latency_s, 50), "latency_ms_p99": pct(self.latency_s, 99),

@@ -150,3 +150,16 @@ def test_refusal_reporter_without_a_sink_and_the_connect_hint():
     c.signing = SigningCounters(bad_signature=2, unsigned=1)
     hint = rep.connect_hint()
     assert "bad signature" in hint and "another key" in hint and "does not sign" in hint
+
+
+def test_loop_timing_samples_stay_bounded_for_a_long_flight():
+    """The soak's flat memory rests on this: a reservoir of at most max_samples per figure, whose
+    percentiles still describe the whole flight."""
+    from offboard.loop import LoopStats
+    s = LoopStats(0.01, max_samples=1000)
+    for i in range(20_000):
+        s.add(i / 20_000 * 0.01, 1e-4, 1e-5)    # state age rising uniformly over the flight
+    assert len(s.state_age_s) == len(s.latency_s) == 1000
+    summary = s.summary()
+    assert summary["steps"] == 20_000
+    assert abs(summary["state_age_ms_p50"] - 5.0) < 0.5    # the median of the whole flight, not its start

@@ -10,6 +10,8 @@ and checked by one test each:
 * ``killed``: ``offboard run --reconnect 1`` as a user runs it; sim-bridge is killed with SIGKILL
   mid-flight and restarted on the same port; offboard finds it again and flies; then SIGTERM of
   offboard during that flight: an orderly landing, exit 130, logs that parse (tlog, CSV).
+* ``offboard_killed``: kill -9 of ``offboard run`` mid-flight: its tlog and CSV parse, losing
+  at most about a second.
 
 The simulators run in real time: the vehicle must act on its own while the link is down, and a
 lockstep simulator stops with the setpoint stream. Bounds are measured figures with margin.
@@ -145,6 +147,50 @@ def _killed(tmp: Path) -> dict:
     return out
 
 
+def _csv_has_phase(log_dir: Path, phase: str, timeout_s: float) -> bool:
+    """Until the flushed controller.csv holds rows of ``phase``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if phase in set(read_log(log_dir).phase):
+                return True
+        except Exception:   # a CSV being written may end mid-line: look again
+            pass
+        time.sleep(0.05)
+    return False
+
+
+def _offboard_killed(tmp: Path) -> dict:
+    """kill -9 of `offboard run` mid-flight: its tlog and CSV, as the kill left them, parse."""
+    cfg = quick_config(tmp, options={"hover": {"duration_s": 30.0}})
+    port = free_udp_port()
+    log_dir = tmp / "log"
+    sim = TrustSim(cfg, port, [], lockstep=False, log_path=tmp / "sim.log")
+    proc = subprocess.Popen([sys.executable, "-m", "offboard", "run", "--config", str(cfg),
+                             "--connect", f"udpin:127.0.0.1:{port}", "--trajectory", "hover", "--mode", "rates",
+                             "--sync", "state", "--log-dir", str(log_dir)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+    try:
+        tracking = wait_phase(log_dir, "track", 30.0) and _csv_has_phase(log_dir, "track", 30.0)
+        proc.kill()
+        t_kill = time.time()
+        proc.wait(10)
+        mlog = mavutil.mavlink_connection(str(log_dir / "flight.tlog"), dialect="common")
+        n, last_t = 0, 0.0
+        while (m := mlog.recv_match()) is not None:
+            n += 1
+            last_t = max(last_t, m._timestamp)
+        mlog.close()
+        data = read_log(log_dir)
+        return {"tracking": tracking, "tlog_messages": n, "tlog_lost_s": t_kill - last_t, "csv_rows": len(data),
+                "csv_phases": set(data.phase)}
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        sim.stop()
+
+
 def _wait_track_again(log_dir: Path, timeout_s: float) -> bool:
     """Until the second flight is on its trajectory (two 'track' phases in events.csv)."""
     deadline = time.monotonic() + timeout_s
@@ -160,7 +206,7 @@ def _wait_track_again(log_dir: Path, timeout_s: float) -> bool:
 
 @pytest.fixture(scope="module")
 def scenarios(tmp_path_factory):
-    todo = {"lossy": _lossy, "cut": _cut, "killed": _killed}
+    todo = {"lossy": _lossy, "cut": _cut, "killed": _killed, "offboard_killed": _offboard_killed}
     out: dict = {}
     dirs = {name: tmp_path_factory.mktemp(name) for name in todo}   # not from the threads: it races
 
@@ -243,3 +289,14 @@ def test_kill_9_of_sim_bridge_is_noticed_and_a_restarted_one_is_found_then_sigte
             boots.append(m)
     mlog.close()
     assert len(boots) >= 4                                 # heartbeats of both simulator processes
+
+
+def test_kill_9_of_offboard_leaves_logs_that_parse(scenarios):
+    from offboard.logs import FLUSH_INTERVAL_S
+    d = _get(scenarios, "offboard_killed")
+    assert d["tracking"]
+    print(f"\nmeasured kill -9 of offboard: tlog {d['tlog_messages']} messages, last one {d['tlog_lost_s']:.2f} s "
+          f"before the kill (flushed every {FLUSH_INTERVAL_S} s); CSV {d['csv_rows']} rows")
+    assert d["tlog_messages"] > 200 and d["csv_rows"] > 50 and "track" in d["csv_phases"]
+    # The flusher runs every FLUSH_INTERVAL_S: what the kill lost is about that, "at most a second".
+    assert d["tlog_lost_s"] < FLUSH_INTERVAL_S + 1.0

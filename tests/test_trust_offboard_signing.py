@@ -129,7 +129,10 @@ def test_without_signing_only_the_vehicle_is_listened_to(link_factory):
     link, port, lines = link_factory()
     v = TinyVehicle(port)
     s = Streaming(v, pos=(0.0, 0.0, -1.0))
-    spoofers = [TinyVehicle(port, sysid=42, compid=1), TinyVehicle(port, sysid=1, compid=77)]
+    # Other systems and components on the vehicle's own address (what a MAVLink router forwards),
+    # and one from an address of its own (dropped before parsing: see offboard/link/datagram.py).
+    spoofers = [mavlink.MAVLink(None, srcSystem=42, srcComponent=1), mavlink.MAVLink(None, srcSystem=1, srcComponent=77)]
+    elsewhere = TinyVehicle(port, sysid=1, compid=1)
     try:
         link.connect(5.0)
         assert until(lambda: link.wait_fresh(None, 0.1) is not None, 5.0)
@@ -137,10 +140,14 @@ def test_without_signing_only_the_vehicle_is_listened_to(link_factory):
         sent = 0
         for _ in range(50):
             for sp in spoofers:
-                sp.heartbeat()
-                sp.state(pos=(8.0, 8.0, -8.0))
-                sp.send(mavlink.MAVLink_command_ack_message(400, 0))
-                sent += 4
+                for m in (mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3),
+                          mavlink.MAVLink_attitude_quaternion_message(0, 0, 1, 0, 0, 0, 0, 0),
+                          mavlink.MAVLink_local_position_ned_message(0, 8, 8, -8, 0, 0, 0),
+                          mavlink.MAVLink_command_ack_message(400, 0)):
+                    v.conn.write(m.pack(sp))
+                    sent += 1
+            elsewhere.heartbeat()
+            elsewhere.state(pos=(7.0, 7.0, -7.0))
             # paced, so that the socket buffer never overflows and every frame can be counted
             until(lambda: link.counters.wrong_peer - base >= sent, 1.0, every_s=0.001)
         assert until(lambda: link.counters.wrong_peer - base >= sent, 5.0), (link.counters.wrong_peer, sent)
@@ -148,7 +155,7 @@ def test_without_signing_only_the_vehicle_is_listened_to(link_factory):
         after = link.wait_fresh(mark, 5.0)
     finally:
         s.stop()
-        for x in [v, *spoofers]:
+        for x in (v, elsewhere):
             x.close()
     print(f"\nmeasured wrong_peer frames ignored: {link.counters.wrong_peer - base} of {sent} sent by spoofers")
     assert link.counters.wrong_peer - base == sent          # every one counted, none taken
@@ -213,14 +220,17 @@ def test_sim_signing_with_another_key_is_refused_with_a_clear_message(tmp_path):
         assert all(hexkey not in p.read_text(errors="replace") for p in log_dir.iterdir())
 
 
-def test_bad_key_file_is_a_clear_error(tmp_path):
+def test_bad_key_file_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    from offboard.cli import main
     key_file = write_key(tmp_path / "k.key", secrets.token_bytes(32))
     os.chmod(key_file, 0o644)
     cfg = quick_config(tmp_path)
-    proc = subprocess.run([sys.executable, "-m", "offboard", "run", "--config", str(cfg), "--signing-key",
-                           str(key_file)], capture_output=True, text=True, cwd=REPO, timeout=30)
-    assert proc.returncode == 2 and "readable by others" in proc.stderr and "chmod 600" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "offboard", "run", "--config", str(cfg), "--signing"],
-                          capture_output=True, text=True, cwd=REPO, timeout=30,
-                          env={**os.environ, "MAVLINK_SIGNING_KEY": ""})
-    assert proc.returncode == 2 and "MAVLINK_SIGNING_KEY" in proc.stderr
+    assert main(["run", "--config", str(cfg), "--signing-key", str(key_file)]) == 2
+    err = capsys.readouterr().err
+    assert "readable by others" in err and "chmod 600" in err
+    monkeypatch.setenv("MAVLINK_SIGNING_KEY", "")
+    assert main(["run", "--config", str(cfg), "--signing"]) == 2
+    assert "MAVLINK_SIGNING_KEY" in capsys.readouterr().err
+    monkeypatch.setenv("MAVLINK_SIGNING_KEY", "abcd")
+    assert main(["run", "--config", str(cfg), "--signing"]) == 2
+    assert "must be 32 bytes" in capsys.readouterr().err

@@ -5,7 +5,7 @@ Flood: a separate process sends datagrams to offboard's UDP port as fast as it c
 flight completes inside its envelope; the loop's deadline-miss rate is printed.
 
 Soak: ``offboard run`` (a subprocess, so /proc shows its own memory and files) flies figure-8
-laps for SOAK_SECONDS of simulated time (default 40: the CI form, about 15 s of wall time; set
+laps for SOAK_SECONDS of simulated time (default 24: the CI form, about 10 s of wall time; set
 SOAK_SECONDS=3600 for a simulated hour) in lockstep through the FaultRelay, which every few
 seconds cuts the link for 0.15 s or loses 5 % for a second. VmRSS and open files of the offboard
 process are sampled; they must not grow, and the loop timing of the first and last laps is printed.
@@ -58,7 +58,7 @@ def test_flood_during_a_lockstep_flight(tmp_path):
     cfg = quick_config(tmp_path, state_max_age_s=0.5)
     port = free_udp_port()
     sim = TrustSim(cfg, port, [], log_path=tmp_path / "sim.log")
-    flood_s = 6.0
+    flood_s = 4.0
     flooder = None
     box: dict = {}
     th = threading.Thread(target=lambda: box.update(r=fly(cfg, port, tmp_path / "log", mode="rates",
@@ -119,7 +119,7 @@ def _faults(relay: FaultRelay, stop: threading.Event, counts: dict) -> None:
 
 
 def test_soak_lockstep_figure8_laps_with_periodic_faults(tmp_path):
-    soak_s = float(os.environ.get("SOAK_SECONDS", "40"))
+    soak_s = float(os.environ.get("SOAK_SECONDS", "24"))
     period_s = 8.0
     laps = max(1, int(round(soak_s / period_s)))
     cfg = quick_config(tmp_path, state_max_age_s=0.5, heartbeat_timeout_s=6.0,

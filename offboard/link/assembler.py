@@ -49,9 +49,9 @@ class StateAssembler:
         self._clock = clock
         self._cond = threading.Condition()
         self._quat: np.ndarray | None = None
-        self._rates = np.zeros(3)
+        self._rates = (0.0, 0.0, 0.0)
         self._pos: np.ndarray | None = None
-        self._vel = np.zeros(3)
+        self._vel = (0.0, 0.0, 0.0)
         self._att_t = self._pos_t = -math.inf
         self._att_vt = self._pos_vt = 0.0
         self._att_n = self._pos_n = 0
@@ -65,11 +65,16 @@ class StateAssembler:
     def attitude(self, quat_wxyz, rates_frd_rad_s, vehicle_time_s: float, quaternion: bool = True):
         """An attitude (and body rates) measurement. ``quaternion=False`` marks ATTITUDE, used
         only while no ATTITUDE_QUATERNION arrives."""
-        q = np.asarray(quat_wxyz, dtype=float)
-        w = np.asarray(rates_frd_rad_s, dtype=float)
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(w))) or np.linalg.norm(q) < 1e-6:
+        # Plain floats: this runs in the receive thread once per message, and numpy's per-call
+        # overhead on 3- and 4-vectors was most of the link's latency.
+        qw, qx, qy, qz = (float(c) for c in quat_wxyz)
+        p, q, r = (float(c) for c in rates_frd_rad_s)
+        n2 = qw * qw + qx * qx + qy * qy + qz * qz
+        if not math.isfinite(n2 + p + q + r) or n2 < 1e-12:
             self.rejected += 1
             return
+        n = math.sqrt(n2)
+        quat_t, rates_t = (qw / n, qx / n, qy / n, qz / n), (p, q, r)
         now = self._clock()
         with self._cond:
             if quaternion:
@@ -79,8 +84,8 @@ class StateAssembler:
             if self._att_n and 0.0 < self._att_vt - float(vehicle_time_s) < REORDER_WINDOW_S:
                 self.out_of_order += 1
                 return
-            self._quat = q / np.linalg.norm(q)
-            self._rates = w
+            self._quat = quat_t
+            self._rates = rates_t
             self._att_t, self._att_vt = now, float(vehicle_time_s)
             self._att_n += 1
             self._cond.notify_all()
@@ -96,9 +101,11 @@ class StateAssembler:
     def position(self, pos_ned_m, vel_ned_m_s, vehicle_time_s: float, from_odometry: bool = False):
         """A local position and world-frame velocity (LOCAL_POSITION_NED, or ODOMETRY while no
         LOCAL_POSITION_NED arrives)."""
-        p = np.asarray(pos_ned_m, dtype=float)
-        v = np.asarray(vel_ned_m_s, dtype=float)
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        p = tuple(float(c) for c in pos_ned_m)
+        v = tuple(float(c) for c in vel_ned_m_s)
+        if len(p) != 3 or len(v) != 3:
+            raise ValueError(f"position and velocity need 3 components, got {p}, {v}")
+        if not math.isfinite(sum(p) + sum(v)):
             self.rejected += 1
             return
         now = self._clock()
@@ -132,11 +139,17 @@ class StateAssembler:
             return None
         now = self._clock()
         state = VehicleState(
-            time_s=max(self._att_t, self._pos_t), position_ned_m=self._pos.copy(),
-            velocity_ned_m_s=self._vel.copy(), attitude_quat=self._quat.copy(),
-            rates_frd_rad_s=self._rates.copy(), attitude_age_s=now - self._att_t,
+            time_s=max(self._att_t, self._pos_t), position_ned_m=np.array(self._pos),
+            velocity_ned_m_s=np.array(self._vel), attitude_quat=np.array(self._quat),
+            rates_frd_rad_s=np.array(self._rates), attitude_age_s=now - self._att_t,
             position_age_s=now - self._pos_t)
         return StateSample(state, max(self._att_vt, self._pos_vt), (self._att_n, self._pos_n))
+
+    def is_fresh(self, mark: tuple[int, int] | None) -> bool:
+        """Whether a complete state newer than ``mark`` in both parts exists (cheap: no snapshot)."""
+        with self._cond:
+            return (self._quat is not None and self._pos is not None
+                    and (mark is None or (self._att_n > mark[0] and self._pos_n > mark[1])))
 
     def latest(self) -> StateSample | None:
         """The newest complete state with its ages as of now, or None before both parts came."""

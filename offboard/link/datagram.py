@@ -173,7 +173,11 @@ class DatagramFramer:
     def vehicle_seen(self) -> None:
         """The frame just parsed is from the vehicle: send to where it came from, and only there."""
         conn, addr = self.conn, self.addr
-        if addr is None or not conn.udp_server:
+        if addr is None:
+            return
+        if not conn.udp_server:          # udpout: we chose where to send; only remember who talks
+            if addr != self.vehicle_addr:
+                self.vehicle_addr, self._vehicle_t = addr, time.monotonic()
             return
         if addr != self.vehicle_addr or len(conn.clients) != 1:
             self.vehicle_addr = addr

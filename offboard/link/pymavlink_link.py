@@ -8,6 +8,7 @@ offboard-loss failsafe takes over).
 from __future__ import annotations
 
 import math
+import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -33,6 +34,8 @@ class PymavlinkLink:
         self.assembler = StateAssembler()
         self.commander = Commander(self.transport)
         self.transport.handlers.append(self._on_message)
+        # The two state messages skip pymavlink's generic parser (offboard.link.fastpath).
+        self.transport.fast_handlers = {31: self._on_attitude_quaternion, 32: self._on_local_position}
 
     @property
     def counters(self) -> LinkCounters:
@@ -73,11 +76,29 @@ class PymavlinkLink:
                        (msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_usec / 1e6,
                        int(msg.child_frame_id))
 
+    def _on_attitude_quaternion(self, decoded) -> None:
+        t_ms, q, w = decoded
+        self.assembler.attitude(q, w, t_ms / 1000.0)
+
+    def _on_local_position(self, decoded) -> None:
+        t_ms, p, v = decoded
+        self.assembler.position(p, v, t_ms / 1000.0)
+
     def latest(self) -> StateSample | None:
         return self.assembler.latest()
 
     def wait_fresh(self, mark, timeout_s: float) -> StateSample | None:
-        return self.assembler.wait_fresh(mark, timeout_s)
+        tr, a = self.transport, self.assembler
+        if not tr.can_pump:
+            return a.wait_fresh(mark, timeout_s)
+        # Read the socket in this (the loop's) thread: see Transport.pump.
+        deadline = time.monotonic() + timeout_s
+        while not a.is_fresh(mark):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            tr.pump(left)
+        return a.latest()
 
     # --- sending -------------------------------------------------------------------------
 

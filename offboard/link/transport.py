@@ -7,6 +7,7 @@ is counted and dropped, never raised.
 from __future__ import annotations
 
 import os
+import select
 import threading
 import time
 from typing import Callable
@@ -16,6 +17,7 @@ os.environ.setdefault("MAVLINK20", "1")   # our frames are MAVLink 2 from the fi
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from . import fastpath  # noqa: E402
 from . import CommandResult, FrameSink, LinkCounters, LinkError, NoHeartbeatError, VehicleStatus, normalize_url  # noqa: E402
 from ..signing import enable_signing  # noqa: E402
 from .datagram import DatagramFramer  # noqa: E402
@@ -26,6 +28,15 @@ from .px4 import (MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER,  # noqa: 
 
 # HEARTBEAT types that are not a vehicle: GCS, onboard controller, gimbal, ADSB, camera...
 NOT_A_VEHICLE_TYPES = frozenset({6, 18, 26, 27, 30, 31})
+# The hot messages offboard.link.fastpath decodes without pymavlink, and their counter keys.
+FAST_DECODERS = {fastpath.MSG_ID_ATTITUDE_QUATERNION: fastpath.decode_attitude_quaternion,
+                 fastpath.MSG_ID_LOCAL_POSITION_NED: fastpath.decode_local_position_ned}
+FAST_KEYS = {fastpath.MSG_ID_ATTITUDE_QUATERNION: "rx.ATTITUDE_QUATERNION",
+             fastpath.MSG_ID_LOCAL_POSITION_NED: "rx.LOCAL_POSITION_NED"}
+_FAST_DONE = object()
+# While a caller pumps the socket itself (Transport.pump, from the loop's wait_fresh), the receive
+# thread stands aside until this long after the last pump (s).
+PUMP_HOLD_S = 0.1
 MAV_STATE_ACTIVE = 4
 
 
@@ -46,6 +57,11 @@ class Transport:
         self.baud = baud
         self.counters = LinkCounters()
         self.handlers: list = []
+        # msg id -> handler(decoded tuple) for the hot messages (see _recv_fast); a backend that
+        # needs pymavlink message objects for them (MAVSDK: the raw bytes) registers none.
+        self.fast_handlers: dict = {}
+        self._rx_gate = threading.Lock()      # held by whoever is reading and dispatching frames
+        self._pump_until = 0.0
         self._conn = None
         self._send_lock = threading.Lock()
         self._status_lock = threading.Lock()
@@ -144,45 +160,83 @@ class Transport:
 
     # --- receiving -----------------------------------------------------------------------
 
+    @property
+    def can_pump(self) -> bool:
+        """Whether a caller may read the socket itself (:meth:`pump`): a UDP connection whose hot
+        messages take the lean decoder."""
+        return self._conn is not None and bool(self.fast_handlers) and isinstance(self._conn, mavutil.mavudp)
+
+    def pump(self, timeout_s: float) -> int:
+        """Wait up to ``timeout_s`` for frames and dispatch them in the calling thread; returns
+        how many. The loop calls this while it waits for a state: the state is then decoded and
+        used by one thread, with no wake-up of another in between (one fewer thread hand-off per
+        step); meanwhile the receive thread stands aside."""
+        self._pump_until = time.monotonic() + PUMP_HOLD_S
+        conn = self._conn
+        n = self._drain(conn)
+        if n:
+            return n
+        try:
+            select.select((conn.port,), (), (), max(0.0, timeout_s))
+        except (OSError, ValueError):
+            return 0
+        return self._drain(conn)
+
+    def _drain(self, conn) -> int:
+        """Dispatch every frame that can be read now; how many."""
+        fast = self.can_pump
+        n = 0
+        with self._rx_gate:
+            while True:
+                try:
+                    msg = self._recv_fast(conn) if fast else conn.recv_msg()
+                except Exception:  # a malformed frame or a closed socket: count, keep going
+                    self.counters.rx_bad += 1
+                    return n
+                if msg is None:
+                    return n
+                n += 1
+                if msg is not _FAST_DONE:
+                    self._dispatch(msg)
+
     def _rx_loop(self) -> None:
         conn = self._conn
         while not self._stop.is_set():
-            try:
-                msg = conn.recv_msg()
-            except Exception:  # a malformed frame or a closed socket: count, keep going
-                self.counters.rx_bad += 1
-                msg = None
-                if self._stop.is_set():
-                    return
-            if msg is None:
+            hold = self._pump_until - time.monotonic()
+            if hold > 0:
+                self._stop.wait(hold)
+                continue
+            if self._drain(conn) == 0:
                 try:
                     conn.select(0.02)
                 except Exception:
                     self._stop.wait(0.02)
-                continue
-            if msg.get_type() == "BAD_DATA":
-                self.counters.rx_bad += 1
-                self.refusals.poke()
-                continue
-            self.counters.rx_messages += 1
-            key = f"rx.{msg.get_type()}"
-            self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
-            if self.on_frame is not None:
-                self.on_frame(bytes(msg.get_msgbuf()), time.time())
-            self._track(msg)
-            if self.target_system is not None and (
-                    msg.get_srcSystem() != self.target_system
-                    or (self.target_component is not None and msg.get_srcComponent() != self.target_component)):
-                self.counters.wrong_peer += 1     # not our vehicle: no handler sees it
-                self.refusals.poke()
-                continue
-            if self._framer is not None and self.from_vehicle(msg):
-                self._framer.vehicle_seen()       # replies go to the vehicle's address only
-            for h in self.handlers:
-                try:
-                    h(msg)
-                except (ValueError, TypeError, AttributeError, IndexError):
-                    self.counters.rx_rejected += 1
+
+    def _dispatch(self, msg) -> None:
+        """One decoded pymavlink message: count, log, track, filter, hand to the handlers."""
+        if msg.get_type() == "BAD_DATA":
+            self.counters.rx_bad += 1
+            self.refusals.poke()
+            return
+        self.counters.rx_messages += 1
+        key = f"rx.{msg.get_type()}"
+        self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
+        if self.on_frame is not None:
+            self.on_frame(bytes(msg.get_msgbuf()), time.time())
+        self._track(msg)
+        if self.target_system is not None and (
+                msg.get_srcSystem() != self.target_system
+                or (self.target_component is not None and msg.get_srcComponent() != self.target_component)):
+            self.counters.wrong_peer += 1     # not our vehicle: no handler sees it
+            self.refusals.poke()
+            return
+        if self._framer is not None and self.from_vehicle(msg):
+            self._framer.vehicle_seen()       # replies go to the vehicle's address only
+        for h in self.handlers:
+            try:
+                h(msg)
+            except (ValueError, TypeError, AttributeError, IndexError):
+                self.counters.rx_rejected += 1
 
     def _on_foreign(self) -> None:
         self.counters.wrong_address += 1
@@ -191,6 +245,43 @@ class Transport:
     def _on_truncated(self, n_bytes: int) -> None:
         self.counters.rx_bad += 1
         self.refusals.poke()
+
+    def _recv_fast(self, conn):
+        """One datagram: a lone, unsigned, well-formed ATTITUDE_QUATERNION or LOCAL_POSITION_NED
+        from the vehicle goes to its fast handler (_FAST_DONE); anything else goes to pymavlink
+        exactly as ``recv_msg`` would (which counts and drops garbage and checks signatures)."""
+        data = conn.recv()
+        if data and self._fast_frame(conn, data):
+            return _FAST_DONE
+        if data and conn.first_byte:
+            conn.auto_mavlink_version(data)
+        msg = conn.mav.parse_char(data)
+        if msg is not None:
+            conn.post_message(msg)
+        return msg
+
+    def _fast_frame(self, conn, data: bytes) -> bool:
+        msg_id = fastpath.frame_msg_id(data)
+        handler = self.fast_handlers.get(msg_id)
+        if (handler is None or data[5] != self.target_system or data[6] != self.target_component
+                or getattr(conn.mav.signing, "secret_key", None) is not None):
+            return False       # not a hot message from our vehicle, or signing is on: pymavlink's
+        decoded = FAST_DECODERS[msg_id](data)
+        if decoded is None:
+            return False
+        c = self.counters
+        c.rx_messages += 1
+        if self._framer is not None:
+            self._framer.vehicle_seen()       # as for any frame from the vehicle
+        key = FAST_KEYS[msg_id]
+        c.by_type[key] = c.by_type.get(key, 0) + 1
+        if self.on_frame is not None:
+            self.on_frame(data, time.time())
+        try:
+            handler(decoded)
+        except (ValueError, TypeError, IndexError):
+            c.rx_rejected += 1
+        return True
 
     def from_vehicle(self, msg) -> bool:
         return (self.target_system is not None and msg.get_srcSystem() == self.target_system
