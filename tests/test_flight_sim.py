@@ -25,6 +25,7 @@ import tomlkit
 
 from offboard.flight import ExitReason
 from offboard.logs import read_log
+from scenarios import result_of, run_concurrently
 
 REPO = Path(__file__).resolve().parents[1]
 RATE_HZ = 100.0
@@ -367,31 +368,12 @@ def _killed(tmp: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def failsafes(tmp_path_factory):
-    scenarios = {"geofence": _geofence, "stale": _stale, "killed": _killed}
-    out: dict = {}
-
-    def run(name):
-        try:
-            out[name] = scenarios[name](tmp_path_factory.mktemp(name))
-        except Exception as e:  # reported by the test that reads this scenario
-            out[name] = {"error": repr(e)}
-
-    threads = [threading.Thread(target=run, args=(n,)) for n in scenarios]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(90.0)
-    return out
-
-
-def _scenario(failsafes, name) -> dict:
-    d = failsafes.get(name)
-    assert d is not None and "error" not in d, d
-    return d
+    return run_concurrently({"geofence": _geofence, "stale": _stale, "killed": _killed},
+                            tmp_path_factory, join_s=90.0)
 
 
 def test_geofence_breach_stops_commanding_and_lands(failsafes):
-    d = _scenario(failsafes, "geofence")
+    d = result_of(failsafes, "geofence")
     r = d["r"]
     assert r.reason is ExitReason.ENVELOPE and "geofence_north_m" in r.detail, r.detail
     assert r.exit_code == 7 and not r.in_envelope
@@ -406,7 +388,7 @@ def test_geofence_breach_stops_commanding_and_lands(failsafes):
 def test_stale_state_stops_the_stream_and_the_vehicle_takes_over(failsafes):
     """We stop at once; our land request cannot cross the cut: the vehicle's own offboard-loss
     failsafe brings it down."""
-    d = _scenario(failsafes, "stale")
+    d = result_of(failsafes, "stale")
     assert d["tracking"] and not d["alive"]
     r = d["r"]
     assert r.reason is ExitReason.STALE_STATE and r.exit_code == 5, r.detail
@@ -416,7 +398,7 @@ def test_stale_state_stops_the_stream_and_the_vehicle_takes_over(failsafes):
 
 
 def test_vehicle_killed_mid_flight_ends_the_run(failsafes):
-    d = _scenario(failsafes, "killed")
+    d = result_of(failsafes, "killed")
     assert d["tracking"] and not d["alive"]
     r = d["r"]
     assert r.reason in (ExitReason.STALE_STATE, ExitReason.VEHICLE_LOST) and r.exit_code != 0

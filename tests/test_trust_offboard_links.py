@@ -32,6 +32,7 @@ from pymavlink import mavutil
 from fault_relay import FaultRelay, Faults
 from offboard.flight import ExitReason
 from offboard.logs import read_log
+from scenarios import result_of, run_concurrently
 from test_flight_sim import FAST_FAILSAFE, REPO, check_logs, free_udp_port, quick_config, wait_phase
 from test_trust_offboard_helpers import TrustSim, events, fly, result_json
 
@@ -206,32 +207,12 @@ def _wait_track_again(log_dir: Path, timeout_s: float) -> bool:
 
 @pytest.fixture(scope="module")
 def scenarios(tmp_path_factory):
-    todo = {"lossy": _lossy, "cut": _cut, "killed": _killed, "offboard_killed": _offboard_killed}
-    out: dict = {}
-    dirs = {name: tmp_path_factory.mktemp(name) for name in todo}   # not from the threads: it races
-
-    def run(name):
-        try:
-            out[name] = todo[name](dirs[name])
-        except Exception as e:  # reported by the test that reads this scenario
-            out[name] = {"error": repr(e)}
-
-    threads = [threading.Thread(target=run, args=(n,)) for n in todo]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(120.0)
-    return out
-
-
-def _get(scenarios, name) -> dict:
-    d = scenarios.get(name)
-    assert d is not None and "error" not in d, d
-    return d
+    return run_concurrently({"lossy": _lossy, "cut": _cut, "killed": _killed, "offboard_killed": _offboard_killed},
+                            tmp_path_factory, join_s=120.0)
 
 
 def test_twenty_percent_loss_and_jitter_still_fly_the_figure8(scenarios):
-    d = _get(scenarios, "lossy")
+    d = result_of(scenarios, "lossy")
     r = d["r"]
     assert r.reason is ExitReason.COMPLETE, r.detail
     c = r.counters
@@ -248,7 +229,7 @@ def test_twenty_percent_loss_and_jitter_still_fly_the_figure8(scenarios):
 
 
 def test_a_three_second_cut_fails_safe_then_offboard_reconnects_and_flies_again(scenarios):
-    d = _get(scenarios, "cut")
+    d = result_of(scenarios, "cut")
     assert d["tracking"] and d["noticed"], d
     print(f"\nmeasured cut: offboard noticed after {d['t_noticed_s']:.2f} s; sim-bridge's status showed its "
           f"failsafe {d['t_sim_failsafe_s']:.2f} s after the cut (COM_OF_LOSS_T "
@@ -268,7 +249,7 @@ def test_a_three_second_cut_fails_safe_then_offboard_reconnects_and_flies_again(
 
 
 def test_kill_9_of_sim_bridge_is_noticed_and_a_restarted_one_is_found_then_sigterm_lands(scenarios):
-    d = _get(scenarios, "killed")
+    d = result_of(scenarios, "killed")
     assert d["tracking"] and d["noticed"], d
     print(f"\nmeasured kill -9: noticed after {d['t_noticed_s']:.2f} s (heartbeat_timeout_s 3, "
           f"state_max_age_s 0.25); restarted sim-bridge flying again after {d['t_refound_s']:.2f} s")
@@ -293,7 +274,7 @@ def test_kill_9_of_sim_bridge_is_noticed_and_a_restarted_one_is_found_then_sigte
 
 def test_kill_9_of_offboard_leaves_logs_that_parse(scenarios):
     from offboard.logs import FLUSH_INTERVAL_S
-    d = _get(scenarios, "offboard_killed")
+    d = result_of(scenarios, "offboard_killed")
     assert d["tracking"]
     print(f"\nmeasured kill -9 of offboard: tlog {d['tlog_messages']} messages, last one {d['tlog_lost_s']:.2f} s "
           f"before the kill (flushed every {FLUSH_INTERVAL_S} s); CSV {d['csv_rows']} rows")
