@@ -5,7 +5,8 @@ Reported: the loop's own deadline misses and late ticks (its result.json, ``timi
 jitter of the setpoint stream as the vehicle sees it (|interval - period| between consecutive
 setpoints while armed in OFFBOARD), the setpoints per second achieved, the CPU the offboard
 process used (% of one core) and the busy share of each core of the machine over the window
-(/proc/stat; other programs count too: the machine is shared).
+(/proc/stat; other programs count too: the machine is shared; tick-sampled, so it under-reads
+the short bursts of a 1 kHz loop on a VM: the per-process figures are the reliable ones).
 
     python -m bench.loop_steadiness                 # 60 s at 1000 Hz
     python -m bench.loop_steadiness --duration 20 --rate 500
@@ -71,14 +72,16 @@ def main(argv: list[str] | None = None) -> int:
         def until(rec, now_ns: int) -> bool:
             if "from" not in mark:
                 if rec.engaged_t_ns is not None:
-                    mark["from"] = rec.engaged_t_ns + int(1e9)
+                    mark["from"] = rec.engaged_t_ns + int((0.3 if args.smoke else 1.0) * 1e9)
                 elif now_ns - veh._boot_ns > 40e9 or proc.poll() is not None:
                     return True
                 return False
             if "cpu0" not in mark and now_ns >= mark["from"]:
                 mark["cpu0"], mark["proc0"], mark["t0"] = cpu_times(), process_cpu_s(proc.pid), time.perf_counter()
+                mark["self0"] = time.process_time()
             if "to" not in mark and now_ns >= mark["from"] + int(args.duration * 1e9):
                 mark["cpu1"], mark["proc1"], mark["t1"] = cpu_times(), process_cpu_s(proc.pid), time.perf_counter()
+                mark["self1"] = time.process_time()
                 mark["to"] = now_ns
                 proc.send_signal(signal.SIGINT)      # lands and disarms under its own control
             return proc.poll() is not None or ("to" in mark and now_ns - mark["to"] > SHUTDOWN_TIMEOUT_S * 1e9)
@@ -112,7 +115,11 @@ def main(argv: list[str] | None = None) -> int:
            "interval_us": summarize(intervals), "jitter_us": summarize(jitter),
            "intervals_over_2_periods": int((intervals > 2 * period_us).sum()),
            "offboard_cpu_percent_of_one_core": 100.0 * (mark["proc1"] - mark["proc0"]) / wall,
-           "machine_cpu_busy_percent_per_core": per_core, "load_average": os.getloadavg(),
+           "bench_vehicle_cpu_percent_of_one_core": 100.0 * (mark["self1"] - mark["self0"]) / wall,
+           # /proc/stat is sampled at the kernel tick; a 1 kHz loop beats against it, so on this
+           # kind of VM it under-reads short bursts (compare the per-process figures above).
+           "machine_cpu_busy_percent_per_core": per_core,
+           "machine_cpu_jiffies_per_core": [[b1 - b0, t1 - t0] for (b0, t0), (b1, t1) in zip(mark["cpu0"], mark["cpu1"])], "load_average": os.getloadavg(),
            "flight_exit": flight.get("reason"), "flight_timing": timing,
            "vehicle_late_ticks": rec.late_ticks}
     rows = [{"k": "setpoints/s", "v": out["setpoints_per_s"]},
@@ -124,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
             {"k": "jitter max (µs)", "v": out["jitter_us"].get("max")},
             {"k": "gaps > 2 periods", "v": out["intervals_over_2_periods"]},
             {"k": "offboard CPU (% of a core)", "v": out["offboard_cpu_percent_of_one_core"]},
-            *({"k": f"core {i} busy (%)", "v": c} for i, c in enumerate(per_core))]
+            {"k": "bench vehicle CPU (% of a core)", "v": out["bench_vehicle_cpu_percent_of_one_core"]},
+            *({"k": f"core {i} busy (%, /proc/stat)", "v": c} for i, c in enumerate(per_core))]
     print(table(rows, [("k", f"{args.duration:g} s at {args.rate:g} Hz ({args.link})", "s"), ("v", "", ".1f")]))
     path = write_result("loop_steadiness", out, args.out)
     print(f"\nwrote {path}")
