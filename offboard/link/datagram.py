@@ -47,9 +47,20 @@ VEHICLE_QUIET_S = 1.0            # s without a datagram from the vehicle before 
 MAX_DROPS_PER_CALL = 256         # then return, so the receive thread can look at its stop flag
 PARSE_RATE_HZ = 500.0            # datagrams a second parsed per unknown address (vehicle unknown or quiet)
 PARSE_BURST = 50.0
+# A vehicle that streams faster than PARSE_RATE_HZ before we know it (state at 1 kHz) must still
+# be found: datagrams that start with a HEARTBEAT get a bucket of their own, so the stream's
+# tokens cannot starve the vehicle's 1 Hz heartbeat, and a heartbeat flood is still bounded.
+HEARTBEAT_PARSE_RATE_HZ = 20.0
 MAX_TRACKED_ADDRESSES = 256
 RCVBUF_BYTES = 1 << 21           # absorbs bursts (the kernel may cap it at net.core.rmem_max)
 _PARSER_IDLE_LENGTH = 8          # pymavlink's expected_length with an empty buffer (HEADER_LEN_V1 + 2)
+
+
+def _is_heartbeat(data: bytes) -> bool:
+    """The datagram's first frame is a HEARTBEAT (message id 0), MAVLink 2 or 1, from its header."""
+    if len(data) >= 10 and data[0] == 0xFD:
+        return data[7] == 0 and data[8] == 0 and data[9] == 0
+    return len(data) >= 6 and data[0] == 0xFE and data[5] == 0
 
 
 class _SockaddrUnspec(ctypes.Structure):
@@ -87,6 +98,7 @@ class DatagramFramer:
         self._vehicle_t = -float("inf")
         self.foreign = 0
         self._buckets: OrderedDict[tuple, list[float]] = OrderedDict()
+        self._hb_buckets: OrderedDict[tuple, list[float]] = OrderedDict()
         self.connected_to: tuple[str, int] | None = None   # kernel-filtered to this address
         self.connects = 0
         self._bound = conn.port.getsockname()
@@ -144,7 +156,9 @@ class DatagramFramer:
             if addr == self.vehicle_addr:
                 self._vehicle_t = now
                 break
-            if (self.vehicle_addr is None or now - self._vehicle_t > VEHICLE_QUIET_S) and self._admit(addr, now):
+            if (self.vehicle_addr is None or now - self._vehicle_t > VEHICLE_QUIET_S) and (
+                    self._admit(self._buckets, addr, now, PARSE_RATE_HZ)
+                    or (_is_heartbeat(data) and self._admit(self._hb_buckets, addr, now, HEARTBEAT_PARSE_RATE_HZ))):
                 break
             self.foreign += 1
             if self.on_foreign is not None:
@@ -156,14 +170,15 @@ class DatagramFramer:
             conn.last_address = addr
         return data
 
-    def _admit(self, addr, now: float) -> bool:
+    @staticmethod
+    def _admit(buckets: OrderedDict, addr, now: float, rate_hz: float) -> bool:
         """One more datagram from ``addr`` may be parsed (its token bucket is not empty)."""
-        b = self._buckets.get(addr)
+        b = buckets.get(addr)
         if b is None:
-            if len(self._buckets) >= MAX_TRACKED_ADDRESSES:
-                self._buckets.popitem(last=False)
-            b = self._buckets[addr] = [PARSE_BURST, now]
-        b[0] = min(PARSE_BURST, b[0] + (now - b[1]) * PARSE_RATE_HZ)
+            if len(buckets) >= MAX_TRACKED_ADDRESSES:
+                buckets.popitem(last=False)
+            b = buckets[addr] = [PARSE_BURST, now]
+        b[0] = min(PARSE_BURST, b[0] + (now - b[1]) * rate_hz)
         b[1] = now
         if b[0] >= 1.0:
             b[0] -= 1.0
