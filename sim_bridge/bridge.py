@@ -22,6 +22,8 @@ from .plant import Estimator, Plant
 from .sim_config import SimConfig, estimate_params, plant_params
 from .trust import REQUEST_ONLY_COMMANDS, TrustGate, refused_counts
 
+INT32_MAX = 2**31 - 1
+
 SETPOINT_TYPES = frozenset({"SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"})
 # In lockstep, state is also sent at this wall-clock rate while no setpoints come.
 LOCKSTEP_IDLE_HZ = 10.0
@@ -386,10 +388,16 @@ class SimBridge:
             else:
                 result = DENIED if mid >= 0 else UNSUPPORTED
         elif command == M.MAV_CMD_GET_MESSAGE_INTERVAL:
-            mid = int(p[0]) if math.isfinite(p[0]) else -1
-            iv = ep.intervals_s.get(mid)
-            ep.send(M.MAVLink_message_interval_message(max(mid, 0), -1 if iv is None else int(iv * 1e6)))
-            result = ACCEPTED
+            # MESSAGE_INTERVAL carries a uint16 id and an int32 interval: anything else from the
+            # wire is refused rather than packed (a struct error would end the receive path).
+            mid = int(p[0]) if math.isfinite(p[0]) and 0 <= p[0] <= 0xFFFF else -1
+            if mid < 0:
+                result = DENIED
+            else:
+                iv = ep.intervals_s.get(mid)
+                ep.send(M.MAVLink_message_interval_message(
+                    mid, -1 if iv is None else min(int(iv * 1e6), INT32_MAX)))
+                result = ACCEPTED
         elif command == M.MAV_CMD_REQUEST_MESSAGE:
             mid = int(p[0]) if math.isfinite(p[0]) else -1
             builder = self.builders.get(mid)

@@ -344,3 +344,14 @@ def test_flood_at_ten_times_the_normal_rate(start_sim):
     assert rss1 - rss0 < 4096, (rss0, rss1)
     stream(c, hold, 0.1)
     assert c.command(M.MAV_CMD_NAV_LAND) == 0
+
+
+def test_message_interval_fields_out_of_their_wire_range(open_bridge):
+    """Found by the typed-fields property: GET_MESSAGE_INTERVAL for an id beyond uint16, or after
+    a SET_MESSAGE_INTERVAL beyond int32 microseconds, must be answered, not crash the receive path."""
+    b = open_bridge
+    for params in ((M.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 3e38), (M.MAV_CMD_GET_MESSAGE_INTERVAL, 32, 0),
+                   (M.MAV_CMD_GET_MESSAGE_INTERVAL, 1e9, 0), (M.MAV_CMD_GET_MESSAGE_INTERVAL, -5, 0)):
+        cmd, p1, p2 = params
+        assert feed(b, pack(M.MAVLink_command_long_message(1, 1, cmd, 0, p1, p2, 0, 0, 0, 0, 0))) == 1
+    assert_sane(b)
