@@ -61,6 +61,7 @@ LANDED_STATE_ON_GROUND = 1
 # DO_SET_MODE OFFBOARD attempts: on a link losing 20 % each way one attempt gets through with its
 # ACK 64 % of the time; five leave a 0.03 % chance the command never arrived.
 OFFBOARD_RETRIES = 5
+OFFBOARD_RESENDS = 2           # times OFFBOARD is asked again when no HEARTBEAT confirms it
 
 
 class ExitReason(enum.Enum):
@@ -460,12 +461,20 @@ class Flight:
         return f.result()
 
     def _arm_until_accepted(self) -> CommandResult:
+        """Arm, retrying while the vehicle says "temporarily rejected" (estimator settling) and
+        while no ACK comes at all (a lossy link eats commands as well as ACKs; arming an armed
+        vehicle again is harmless), until arm_timeout_s."""
         deadline = time.monotonic() + self.fc.arm_timeout_s
         while True:
             res = self.link.arm(True, retries=1)
             if res.ok or time.monotonic() >= deadline or self._finished.is_set() or (
                     res.result is not None and res.result != ACK_TEMPORARILY_REJECTED):
                 return res
+            if res.result is None:
+                st = self.link.status()
+                if st is not None and st.armed:      # only the ACK was lost
+                    return res
+                continue                             # the ACK wait already took its time
             self._finished.wait(0.5)
 
     def _refused(self, res: CommandResult, doing: str) -> None:
@@ -495,6 +504,7 @@ class Flight:
                     self._say("armed", "armed")
                     self._enter(Phase.OFFBOARD, t_v)
                     self._submit(self.link.set_mode, OFFBOARD, OFFBOARD_RETRIES)
+                    self._mode_resends = 0
                     self._confirm_deadline = math.inf
                 elif time.monotonic() > self._confirm_deadline:
                     raise _Stop(ExitReason.REFUSED, "arming was sent (accepted, or its ACK lost) but the HEARTBEAT never "
@@ -510,6 +520,12 @@ class Flight:
                     self._say("mode", "in OFFBOARD, taking off")
                     self.controller.reset()
                     self._enter(Phase.TAKEOFF, t_v)
+                elif time.monotonic() > self._confirm_deadline and self._mode_resends < OFFBOARD_RESENDS:
+                    # On a lossy link the command (or the switch) may not have arrived although
+                    # no ACK said no: ask again before calling it a refusal.
+                    self._mode_resends += 1
+                    self._submit(self.link.set_mode, OFFBOARD, OFFBOARD_RETRIES)
+                    self._confirm_deadline = math.inf
                 elif time.monotonic() > self._confirm_deadline:
                     raise _Stop(ExitReason.REFUSED, f"OFFBOARD was sent (accepted, or its ACK lost) but the HEARTBEAT shows "
                                 f"{st.mode.name} ({'armed' if st.armed else 'disarmed'}); check that "
