@@ -24,6 +24,7 @@ import pytest
 import tomlkit
 
 from offboard.flight import ExitReason
+from offboard.cli.demo import SimProcess
 from offboard.logs import read_log
 from scenarios import result_of, run_concurrently
 
@@ -79,33 +80,21 @@ def quick_config(directory: Path, base: str = "x500", controller: dict | None = 
     return path
 
 
-class Sim:
-    """sim-bridge in a subprocess sending to 127.0.0.1:port; keeps its --json-status lines."""
+class Sim(SimProcess):
+    """sim-bridge in a subprocess sending to 127.0.0.1:port (the demo's SimProcess: its
+    --json-status lines are kept), with the waits the tests need."""
 
     def __init__(self, config: Path, port: int, lockstep: bool = True, speed: float | None = None,
-                 wind: str | None = None, log_path: Path | None = None):
+                 wind: str | None = None, log_path: Path | None = None, extra: tuple[str, ...] = ()):
         argv = [sys.executable, "-m", "sim_bridge", "--config", str(config), "--json-status",
-                "--mavlink", f"udpout:127.0.0.1:{port}"]
+                "--mavlink", f"udpout:127.0.0.1:{port}", *extra]
         if lockstep:
             argv += ["--lockstep", "--step-ms", f"{1000.0 / RATE_HZ:g}"]
         elif speed:
             argv += ["--speed", f"{speed:g}"]
         if wind:
             argv += ["--wind", wind]
-        self.lines: list[dict] = []
-        self._err = open(log_path or os.devnull, "w")
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self._err, text=True, cwd=REPO,
-                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            if line.startswith("{"):
-                try:
-                    self.lines.append(json.loads(line))
-                except ValueError:
-                    pass
+        super().__init__(argv, log_path or Path(os.devnull))
 
     @property
     def last(self) -> dict:
@@ -129,17 +118,6 @@ class Sim:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait(5)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self._t.join(2)
-        self._err.close()
 
 
 def fly(config: Path, port: int, log_dir: Path, mode: str | None = None, trajectory: str | None = None,

@@ -78,18 +78,7 @@ class TrustSim(Sim):
 
     def __init__(self, config: Path, port: int, extra: list[str], lockstep: bool = True,
                  speed: float | None = None, log_path: Path | None = None):
-        argv = [sys.executable, "-m", "sim_bridge", "--config", str(config), "--json-status",
-                "--mavlink", f"udpout:127.0.0.1:{port}", *extra]
-        if lockstep:
-            argv += ["--lockstep", "--step-ms", f"{1000.0 / RATE_HZ:g}"]
-        elif speed:
-            argv += ["--speed", f"{speed:g}"]
-        self.lines: list[dict] = []
-        self._err = open(log_path or os.devnull, "w")
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self._err, text=True, cwd=REPO,
-                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
+        super().__init__(config, port, lockstep=lockstep, speed=speed, log_path=log_path, extra=tuple(extra))
 
 
 def fly(config: Path, port: int, log_dir: Path, mode: str = "rates", trajectory: str = "hover",
