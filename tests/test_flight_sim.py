@@ -259,7 +259,11 @@ def test_mavsdk_backend_flies_the_same_sequence(sim_factory, tmp_path):
     results = {}
 
     def one(mode: str, trajectory: str) -> None:
-        cfg = quick_config(tmp_path / mode)
+        # Two MAVSDK flights in one process beside the other test workers: MAVSDK's own threads
+        # can hold this process off for a quarter second on a busy 2-core machine. The lockstep
+        # simulator only waits for us, so a longer bound costs nothing; this test is about the
+        # sequence through MAVSDK, not about timing.
+        cfg = quick_config(tmp_path / mode, state_max_age_s=1.0)
         sim, port = sim_factory(cfg)
         results[mode] = (fly(cfg, port, tmp_path / mode / "log", mode=mode, trajectory=trajectory,
                              link="mavsdk"), sim)
