@@ -22,7 +22,6 @@ which credits a setpoint later than one period to a newer state: an optimistic f
 from __future__ import annotations
 
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import tomlkit
 
+from offboard.cli.demo import free_udp_port
+
 from .common import RESULTS_DIR, parser, summarize, table, write_result
 from .vehicle import BenchVehicle, match_by_stamp, match_by_tag, match_latest_before, states_in_window
 
@@ -40,12 +41,6 @@ BASE_CONFIG = ROOT / "configs" / "x500.toml"
 CONTENDERS = ("floor", "offboard", "offboard-mavsdk", "mavsdk-echo")
 RATES_HZ = (100.0, 250.0, 500.0, 1000.0)
 START_TIMEOUT_S = 40.0
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def bench_config(directory: Path) -> Path:

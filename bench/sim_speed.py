@@ -31,6 +31,8 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from offboard.config import load_config  # noqa: E402
 from offboard.model import Mixer  # noqa: E402
 
+from offboard.cli.demo import free_udp_port
+
 from .common import parser, summarize, table, write_result  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -52,12 +54,6 @@ def plant_steps_per_s(n_steps: int) -> float:
         command(rotors)
         step()
     return n_steps / (time.perf_counter() - t0)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def launch_times(timeout_s: float = 20.0) -> dict:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -24,18 +23,12 @@ import pytest
 import tomlkit
 
 from offboard.flight import ExitReason
-from offboard.cli.demo import SimProcess
+from offboard.cli.demo import SimProcess, free_udp_port
 from offboard.logs import read_log
 from scenarios import result_of, run_concurrently
 
 REPO = Path(__file__).resolve().parents[1]
 RATE_HZ = 100.0
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 SIM_DEFAULT = {"estimator_settle": 0.3, "mass_scale": 1.05, "position_noise": 0.002,

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import threading
 import time
 
@@ -21,12 +20,7 @@ from offboard.link import NoHeartbeatError, normalize_url, open_link  # noqa: E4
 from offboard.link.encode import NotFiniteSetpoint, TYPE_MASK_ATTITUDE, TYPE_MASK_RATES  # noqa: E402
 from offboard.link.px4 import HOLD, OFFBOARD, Px4Mode  # noqa: E402
 from offboard.state import AttitudeSetpoint, RatesSetpoint, ThrustTorqueSetpoint  # noqa: E402
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from offboard.cli.demo import free_udp_port
 
 
 class TinyVehicle:

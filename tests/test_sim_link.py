@@ -10,7 +10,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from sim_bridge.client import M, MavClient, px4_mode
+from offboard.cli.demo import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 # The vehicle file without its own [sim] table: each test states the plant it wants.
@@ -87,14 +87,6 @@ def start_sim(tmp_path):
     yield start
     for s in sims:
         s.stop()
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def wait_mode(c: MavClient, mode: str, timeout_s: float = 10.0):
