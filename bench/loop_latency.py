@@ -38,7 +38,8 @@ from .vehicle import BenchVehicle, match_by_stamp, match_by_tag, match_latest_be
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE_CONFIG = ROOT / "configs" / "x500.toml"
-CONTENDERS = ("floor", "offboard", "offboard-mavsdk", "mavsdk-echo")
+CONTENDERS = ("floor", "offboard", "offboard-busy", "offboard-mavsdk", "mavsdk-echo")
+BUSY_POLL_US: float | None = None         # offboard-busy's --busy-poll-us; None: one period (always)
 RATES_HZ = (100.0, 250.0, 500.0, 1000.0)
 START_TIMEOUT_S = 40.0
 
@@ -61,7 +62,8 @@ def bench_config(directory: Path) -> Path:
     return path
 
 
-def contender_argv(name: str, port: int, rate_hz: float, config: Path, log_dir: Path) -> list[str]:
+def contender_argv(name: str, port: int, rate_hz: float, config: Path, log_dir: Path,
+                   busy_poll_us: float | None = BUSY_POLL_US) -> list[str]:
     py = sys.executable
     if name == "floor":
         return [py, "-m", "bench.echo_floor", str(port)]
@@ -72,6 +74,8 @@ def contender_argv(name: str, port: int, rate_hz: float, config: Path, log_dir: 
             "--log-dir", str(log_dir)]
     if name == "offboard-mavsdk":
         argv += ["--link", "mavsdk"]
+    if name == "offboard-busy":
+        argv += ["--busy-poll-us", f"{busy_poll_us if busy_poll_us is not None else 1e6 / rate_hz:g}"]
     return argv
 
 
@@ -80,19 +84,20 @@ def engaged_only(name: str) -> bool:
 
 
 def matcher(name: str):
-    if name in ("floor", "offboard"):
+    if name in ("floor", "offboard", "offboard-busy"):
         return match_by_stamp
     return match_by_tag if name == "mavsdk-echo" else match_latest_before
 
 
-def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workdir: Path) -> dict:
+def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workdir: Path,
+            busy_poll_us: float | None = BUSY_POLL_US) -> dict:
     """One contender at one rate: start it, serve the state, measure, stop it."""
     port = free_udp_port()
     log_dir = workdir / f"log-{name}-{rate_hz:g}-{time.monotonic_ns()}"
     err_path = workdir / f"{name}.stderr"
     config = workdir / "bench_x500.toml"
     with open(err_path, "w") as err:
-        proc = subprocess.Popen(contender_argv(name, port, rate_hz, config, log_dir), cwd=ROOT,
+        proc = subprocess.Popen(contender_argv(name, port, rate_hz, config, log_dir, busy_poll_us), cwd=ROOT,
                                 stdout=subprocess.DEVNULL, stderr=err)
     veh = BenchVehicle(port, rate_hz, stream_after_peer=name != "floor")
     t_start = time.perf_counter_ns()
@@ -125,8 +130,10 @@ def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workd
     out = {"contender": name, "rate_hz": rate_hz, "states": n_states, "answered": len(lat),
            "unanswered": max(0, n_states - len(lat)),
            ("resends" if matcher(name) is match_latest_before else "unmatched"): other,
-           "vehicle_late_ticks": rec.late_ticks, "latency_us": summarize(lat), "_samples": lat}
-    if name in ("offboard", "mavsdk-echo"):
+           "vehicle_late_ticks": rec.late_ticks, "latency_us": summarize(lat), "_samples": lat,
+           "time_source": rec.time_source,
+           "vehicle_wake_us": summarize((u - k) / 1e3 for u, k in zip(rec.sp_user_t_ns, rec.sp_t_ns))}
+    if name in ("offboard", "offboard-busy", "mavsdk-echo"):
         # The echo match and the latest-state match must agree when the echo is right.
         alt, _ = match_latest_before(rec, window["from"], True)
         out["latest_before_p50_us"] = float(np.median(alt)) if alt else None
@@ -178,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=8.0, help="measured seconds per run (default 8)")
     p.add_argument("--warmup", type=float, default=1.0, help="seconds ignored after engaging (default 1)")
     p.add_argument("--contenders", nargs="+", choices=CONTENDERS, default=list(CONTENDERS))
+    p.add_argument("--busy-poll-us", type=float, default=BUSY_POLL_US,
+                   help="offboard-busy's --busy-poll-us (default: one period, i.e. poll all the time)")
     p.add_argument("--plot", type=Path, default=None, help=f"PNG (default {RESULTS_DIR}/latency.png)")
     args = p.parse_args(argv)
     if args.smoke:
@@ -190,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
             runs: dict[str, list[dict]] = {c: [] for c in args.contenders}
             for _ in range(args.runs):        # interleaved, so drift in the machine hits all alike
                 for c in args.contenders:
-                    runs[c].append(run_one(c, rate, args.duration, args.warmup, workdir))
+                    runs[c].append(run_one(c, rate, args.duration, args.warmup, workdir, args.busy_poll_us))
             for c in args.contenders:
                 rows.append(pooled(runs[c]))
                 if rate == max(args.rates):

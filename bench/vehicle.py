@@ -7,9 +7,14 @@ ATTITUDE_QUATERNION and one LOCAL_POSITION_NED whose time_boot_ms is unique per 
 thread around ``select``, so no GIL hand-off sits between a datagram and its timestamp.
 
 Timestamps are ``time.perf_counter_ns()`` in this process: a state is *sent* when the sendto of
-its LOCAL_POSITION_NED (the message that completes the state) returns; a setpoint is *received*
-when its recvfrom returns, before any decoding. The vehicle sits still at home, level, with a
-tiny deterministic wobble so that no contender can cache its way through.
+its LOCAL_POSITION_NED (the message that completes the state) returns (on loopback the datagram
+is then in the contender's socket); a setpoint is *received* when the kernel queued it at the
+vehicle's socket (``SO_TIMESTAMPNS``, on Linux; elsewhere when its recvmsg returns). The kernel
+stamp leaves out the bench vehicle's own wake-up from ``select``, 60-100 µs on a VM and paid only
+when the answer comes after the vehicle fell asleep: that would be the vehicle's latency, not the
+contender's. The recvmsg return time is kept too (``sp_user_t_ns``; their difference is the
+``vehicle_wake_us`` of the results). The vehicle sits still at home, level, with a tiny
+deterministic wobble so that no contender can cache its way through.
 """
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ import os
 import select
 import socket
 import struct
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -34,6 +40,9 @@ SETPOINT_IDS = {82: "<I", 84: "<I", 139: "<Q"}      # message id -> its first fi
 TAG_STEP_M, TAG_MODULUS = 1e-5, 1024
 TAG_HOVER, TAG_GAIN = 0.5, 10.0
 THRUST_OFFSET = 32                                   # SET_ATTITUDE_TARGET payload: float thrust
+# Linux: SO_TIMESTAMPNS (the kernel's receive time as a struct timespec, CLOCK_REALTIME).
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35) if sys.platform.startswith("linux") else None
+ANC_BUFSIZE = socket.CMSG_SPACE(16) if hasattr(socket, "CMSG_SPACE") else 0
 MAIN_OFFBOARD = 6
 HOVER_MODE = (4 << 16) | (3 << 24)                   # AUTO.LOITER, as PX4 boots
 
@@ -45,7 +54,9 @@ class Record:
     rate_hz: float
     state_ms: list[int] = field(default_factory=list)
     state_t_ns: list[int] = field(default_factory=list)
-    sp_t_ns: list[int] = field(default_factory=list)
+    sp_t_ns: list[int] = field(default_factory=list)        # kernel receive time (see module doc)
+    sp_user_t_ns: list[int] = field(default_factory=list)   # when recvmsg returned it to the vehicle
+    time_source: str = "recvmsg"                            # or "kernel" (SO_TIMESTAMPNS)
     sp_stamp_ms: list[int] = field(default_factory=list)
     sp_engaged: list[bool] = field(default_factory=list)   # armed in OFFBOARD when it came
     sp_tag: list[int] = field(default_factory=list)        # state tag read from the thrust (-1: none)
@@ -53,6 +64,19 @@ class Record:
     first_sp_t_ns: int | None = None
     late_ticks: int = 0                                    # state ticks the vehicle itself missed
     commands: dict[int, int] = field(default_factory=dict)
+
+
+def realtime_offset_ns() -> int:
+    """CLOCK_REALTIME minus perf_counter (ns), to put kernel stamps on this process's clock: of a
+    few reads of realtime between two perf_counter reads, the one with the tightest bracket."""
+    best = None
+    for _ in range(9):
+        a = time.perf_counter_ns()
+        r = time.time_ns()
+        b = time.perf_counter_ns()
+        if best is None or b - a < best[0]:
+            best = (b - a, r - (a + b) // 2)
+    return best[1]
 
 
 def frames(data: bytes):
@@ -100,11 +124,19 @@ class BenchVehicle:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
+        self.kernel_stamps = False
+        if SO_TIMESTAMPNS is not None and ANC_BUFSIZE:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self.kernel_stamps = True
+            except OSError:
+                pass
+        self._realtime_offset_ns = realtime_offset_ns()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.armed = False
         self.custom_mode = HOVER_MODE
-        self.rec = Record(rate_hz)
+        self.rec = Record(rate_hz, time_source="kernel" if self.kernel_stamps else "recvmsg")
         self._boot_ns = time.perf_counter_ns()
         self._last_ms = -1
         self._hb_due_ns = 0
@@ -160,12 +192,27 @@ class BenchVehicle:
             if self.engaged and self.rec.engaged_t_ns is None:
                 self.rec.engaged_t_ns = time.perf_counter_ns()
 
-    def _datagram(self, data: bytes, t_ns: int) -> None:
+    def _recv(self) -> tuple[bytes, int, int]:
+        """One datagram, its kernel receive time and the time recvmsg returned (perf_counter ns)."""
+        if not self.kernel_stamps:
+            data = self.sock.recv(4096)
+            t = time.perf_counter_ns()
+            return data, t, t
+        data, anc, _flags, _addr = self.sock.recvmsg(4096, ANC_BUFSIZE)
+        t_user = time.perf_counter_ns()
+        for level, kind, raw in anc:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(raw) >= 16:
+                sec, nsec = struct.unpack_from("qq", raw)
+                return data, sec * 1_000_000_000 + nsec - self._realtime_offset_ns, t_user
+        return data, t_user, t_user
+
+    def _datagram(self, data: bytes, t_ns: int, t_user_ns: int) -> None:
         rec = self.rec
         self.peer_heard = True
         for msg_id, payload, frame in frames(data):
             if msg_id in SETPOINT_IDS:
                 rec.sp_t_ns.append(t_ns)
+                rec.sp_user_t_ns.append(t_user_ns)
                 rec.sp_stamp_ms.append(setpoint_stamp_ms(msg_id, payload))
                 rec.sp_engaged.append(self.engaged)
                 rec.sp_tag.append(thrust_tag(payload) if msg_id == 82 else -1)
@@ -195,12 +242,12 @@ class BenchVehicle:
                 if r:
                     while True:
                         try:
-                            data = sock.recv(4096)
+                            data, t_ns, t_user_ns = self._recv()
                         except (BlockingIOError, InterruptedError):
                             break
                         except OSError:      # ICMP port unreachable surfaced on recv
                             break
-                        self._datagram(data, time.perf_counter_ns())
+                        self._datagram(data, t_ns, t_user_ns)
                     continue
             now = time.perf_counter_ns()
             if now >= next_ns:

@@ -148,14 +148,13 @@ class Controller:
         self.mixer = Mixer.for_vehicle(vehicle)
         self.G = allocation_matrix(vehicle)
 
-        self._idx = np.array([ERROR_NAMES.index(s) for s in states], dtype=np.intp)
-        self._full = np.zeros(len(ERROR_NAMES))
-        self._e = np.zeros(len(states))
-        self._Ke = np.zeros(len(inputs))
-        self._integral = np.zeros(4)
+        self._idx = tuple(ERROR_NAMES.index(s) for s in states)
+        self._integral = [0.0, 0.0, 0.0, 0.0]
         self._u_rpt = np.zeros(self.G.shape[1])
         self.max_position_error_m = self._position_error_limits()
         self.max_integral = self._integral_limits()
+        self._integral_bounds = tuple(self.max_integral.tolist())
+        self._last = None
 
     # --- precomputation -------------------------------------------------------------------------
 
@@ -199,30 +198,40 @@ class Controller:
 
     def reset(self) -> None:
         """Clear the integrators (call when the vehicle leaves the ground or the law takes over)."""
-        self._integral[:] = 0.0
+        self._integral = [0.0, 0.0, 0.0, 0.0]
 
     @property
     def integral(self) -> np.ndarray:
         """World-frame integrals of (measured - reference): x, y, z (m s), psi (rad s); a copy."""
-        return self._integral.copy()
+        return np.array(self._integral)
 
     # --- the step ----------------------------------------------------------------------------
 
     def step(self, state: VehicleState, ref: Reference, dt_s: float) -> tuple[Setpoint, StepInfo]:
-        """One control step: the setpoint for ``state`` against ``ref``; ``dt_s`` (s) advances the
-        integrators. Raises :class:`ControllerError` on a non-finite input."""
+        """One control step: the setpoint for ``state`` against ``ref``, and what it computed;
+        ``dt_s`` (s) advances the integrators. Raises :class:`ControllerError` on a non-finite input."""
+        sp = self.command(state, ref, dt_s)
+        return sp, self.last_info()
+
+    def command(self, state: VehicleState, ref: Reference, dt_s: float) -> Setpoint:
+        """The setpoint of :meth:`step` alone; :meth:`last_info` then gives its StepInfo. The
+        flight loop sends the setpoint first and builds the StepInfo after, off the
+        state-to-setpoint path: scalars are plain floats here because numpy's per-call cost on
+        3- and 4-vectors would be most of the step."""
         pos, vel, q, w = state.position_ned_m, state.velocity_ned_m_s, state.attitude_quat, state.rates_frd_rad_s
-        pr, vr, ar = ref.position_ned_m, ref.velocity_ned_m_s, ref.accel_ned_m_s2
-        x, y, z = float(pos[0]), float(pos[1]), float(pos[2])
-        vx, vy, vz = float(vel[0]), float(vel[1]), float(vel[2])
-        qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-        p, qq, r = float(w[0]), float(w[1]), float(w[2])
+        # One tolist() per vector: indexing numpy arrays element by element costs more.
+        x, y, z = pos.tolist()
+        vx, vy, vz = vel.tolist()
+        qw, qx, qy, qz = q.tolist()
+        p, qq, r = w.tolist()
+        xr, yr, zr = ref.position_ned_m.tolist()
+        vxr, vyr, vzr = ref.velocity_ned_m_s.tolist()
+        an, ae, ad = ref.accel_ned_m_s2.tolist()
         yaw_ref, yaw_rate_ref = float(ref.yaw_rad), float(ref.yaw_rate_rad_s)
         if not math.isfinite(x + y + z + vx + vy + vz + qw + qx + qy + qz + p + qq + r):
             raise ControllerError(f"non-finite state: position {list(pos)}, velocity {list(vel)}, "
                                   f"quaternion {list(q)}, rates {list(w)}")
-        if not math.isfinite(float(pr[0] + pr[1] + pr[2] + vr[0] + vr[1] + vr[2] + ar[0] + ar[1] + ar[2])
-                             + yaw_ref + yaw_rate_ref):
+        if not math.isfinite(xr + yr + zr + vxr + vyr + vzr + an + ae + ad + yaw_ref + yaw_rate_ref):
             raise ControllerError(f"non-finite reference: {ref}")
         if not (math.isfinite(dt_s) and dt_s >= 0.0):
             raise ControllerError(f"dt_s must be finite and >= 0, got {dt_s}")
@@ -232,10 +241,10 @@ class Controller:
         c, s = math.cos(psi), math.sin(psi)
 
         # World -> heading frame of the current yaw: (forward, right) = Rz(psi)^T (north, east).
-        dxn, dyn = x - float(pr[0]), y - float(pr[1])
-        ex, ey, ez = c * dxn + s * dyn, -s * dxn + c * dyn, z - float(pr[2])
-        dvn, dve = vx - float(vr[0]), vy - float(vr[1])
-        evx, evy, evz = c * dvn + s * dve, -s * dvn + c * dve, vz - float(vr[2])
+        dxn, dyn = x - xr, y - yr
+        ex, ey, ez = c * dxn + s * dyn, -s * dxn + c * dyn, z - zr
+        dvn, dve = vx - vxr, vy - vyr
+        evx, evy, evz = c * dvn + s * dve, -s * dvn + c * dve, vz - vzr
         e_psi = math.atan2(math.sin(psi - yaw_ref), math.cos(psi - yaw_ref))
 
         clamped = False
@@ -247,7 +256,6 @@ class Controller:
 
         # Feedforward: the thrust vector T b3 = m (g e3 - a_ref), seen in the heading frame.
         if self.feedforward:
-            an, ae, ad = float(ar[0]), float(ar[1]), float(ar[2])
             af, ar_ = c * an + s * ae, -s * an + c * ae
             vzf = self.g - ad
             t_ff = self.m * math.sqrt(af * af + ar_ * ar_ + vzf * vzf)
@@ -256,7 +264,7 @@ class Controller:
             # Tilt rate from the jerk: d/dt of the heading-frame thrust direction, the frame
             # turning at the reference yaw rate (the vehicle follows it).
             jr = ref.jerk_ned_m_s3
-            jn, je, jd = (0.0, 0.0, 0.0) if jr is None else (float(jr[0]), float(jr[1]), float(jr[2]))
+            jn, je, jd = (0.0, 0.0, 0.0) if jr is None else jr.tolist()
             if not math.isfinite(jn + je + jd):
                 raise ControllerError(f"non-finite reference jerk: {jr}")
             daf = c * jn + s * je + yaw_rate_ref * ar_
@@ -282,19 +290,14 @@ class Controller:
             t_ff, phi_ref, theta_ref = self.m * self.g, 0.0, 0.0
             p_ref, q_ref, r_ref = 0.0, 0.0, yaw_rate_ref
 
-        f = self._full
-        f[0], f[1], f[2] = ex, ey, ez
-        f[3], f[4], f[5] = phi - phi_ref, theta - theta_ref, e_psi
-        f[6], f[7], f[8] = evx, evy, evz
-        f[9], f[10], f[11] = p - p_ref, qq - q_ref, r - r_ref
+        full = [ex, ey, ez, phi - phi_ref, theta - theta_ref, e_psi, evx, evy, evz,
+                p - p_ref, qq - q_ref, r - r_ref]
+        I = self._integral
         if self.has_integral:
-            I = self._integral
-            f[12], f[13] = c * I[0] + s * I[1], -s * I[0] + c * I[1]
-            f[14], f[15] = I[2], I[3]
-        e = self._e
-        np.take(f, self._idx, out=e)
-        np.dot(self.K, e, out=self._Ke)
-        u = -self._Ke
+            full += (c * I[0] + s * I[1], -s * I[0] + c * I[1], I[2], I[3])
+        e = [full[i] for i in self._idx]
+        Ke = self.K.dot(np.array(e)).tolist()
+        u = [-k for k in Ke]
         u[0] += t_ff
         if self.mode == "rates" and self.feedforward:
             u[1] += p_ref
@@ -303,28 +306,32 @@ class Controller:
         elif self.mode == "attitude":
             u[1] += phi_ref
             u[2] += theta_ref
-        if not np.isfinite(u).all():
-            raise ControllerError(f"non-finite command {u.tolist()} from error {e.tolist()}")
+        if not all(map(math.isfinite, u)):
+            raise ControllerError(f"non-finite command {u} from error {e}")
 
         command, setpoint, values, thrust_sat, att_sat = self._limit_and_encode(u, psi, yaw_ref)
 
         integrating = False
         if self.has_integral and not (thrust_sat or att_sat) and dt_s > 0.0:
-            I = self._integral
-            I[0] += dxn * dt_s
-            I[1] += dyn * dt_s
-            I[2] += ez * dt_s
-            I[3] += e_psi * dt_s
-            np.clip(I, -self.max_integral, self.max_integral, out=I)
+            lim = self._integral_bounds
+            for i, de in enumerate((dxn, dyn, ez, e_psi)):
+                I[i] = min(max(I[i] + de * dt_s, -lim[i]), lim[i])
             integrating = True
+        self._last = (e, command, u, values, t_ff, phi_ref, theta_ref, thrust_sat, att_sat, clamped,
+                      integrating, tuple(I), (p_ref, q_ref, r_ref))
+        return setpoint
 
-        info = StepInfo(error=e.copy(), command=command, command_unlimited=u, setpoint=values,
+    def last_info(self) -> StepInfo:
+        """The StepInfo of the last :meth:`command` (fresh arrays)."""
+        (e, command, u, values, t_ff, phi_ref, theta_ref, thrust_sat, att_sat, clamped,
+         integrating, integral, rates_ff) = self._last
+        return StepInfo(error=np.array(e), command=np.array(command, dtype=float),
+                        command_unlimited=np.array(u), setpoint=values,
                         thrust_ff_n=t_ff, phi_ref_rad=phi_ref, theta_ref_rad=theta_ref,
                         thrust_saturated=thrust_sat, attitude_saturated=att_sat, error_clamped=clamped,
-                        integrating=integrating, integral=tuple(self._integral.tolist()),
+                        integrating=integrating, integral=integral,
                         error_names=self.error_names, command_names=self.command_names,
-                        rates_ff_rad_s=(p_ref, q_ref, r_ref))
-        return setpoint, info
+                        rates_ff_rad_s=rates_ff)
 
     def _mix(self, wrench: np.ndarray) -> np.ndarray:
         """Rotor thrusts (N) for the wrench: Mixer.mix, short-cut when it would return the plain
@@ -338,43 +345,40 @@ class Controller:
             return u
         return self.mixer.mix(wrench)
 
-    def _limit_and_encode(self, u: np.ndarray, psi: float, yaw_ref: float):
-        t_req = float(u[0])
+    def _limit_and_encode(self, u: list[float], psi: float, yaw_ref: float):
+        t_req = u[0]
         t = min(max(t_req, self.t_min_n), self.t_max_n)
         thrust_sat = t != t_req
         if self.mode == "thrust-torque":
-            wrench = u.copy()
+            wrench = np.array(u)
             wrench[0] = t
             rotors = self._mix(wrench)
             achieved = self.G @ rotors
             tol = SAT_TOL * max(1.0, self.max_collective_n)
             thrust_sat = thrust_sat or abs(achieved[0] - t) > tol
             att_sat = bool(np.any(np.abs(achieved[1:] - wrench[1:]) > SAT_TOL * self.max_torques_n_m + 1e-15))
-            norm = achieved[1:] / self.max_torques_n_m
+            norm = (achieved[1:] / self.max_torques_n_m).tolist()
             thrust = float(achieved[0]) / self.max_collective_n
-            sp = ThrustTorqueSetpoint(thrust, float(norm[0]), float(norm[1]), float(norm[2]))
-            return achieved, sp, (thrust, float(norm[0]), float(norm[1]), float(norm[2])), thrust_sat, att_sat
+            sp = ThrustTorqueSetpoint(thrust, norm[0], norm[1], norm[2])
+            return achieved, sp, (thrust, norm[0], norm[1], norm[2]), thrust_sat, att_sat
         if self.mode == "rates":
             lim = self.max_rate_rad_s
-            cmd = np.empty(4)
-            cmd[0] = t
-            np.clip(u[1:], -lim, lim, out=cmd[1:])
-            att_sat = bool(np.any(cmd[1:] != u[1:]))
+            p, q, r = (min(max(v, -lim), lim) for v in u[1:])
+            att_sat = p != u[1] or q != u[2] or r != u[3]
             thrust = t / self.max_collective_n
-            sp = RatesSetpoint(thrust, float(cmd[1]), float(cmd[2]), float(cmd[3]))
-            return cmd, sp, (thrust, float(cmd[1]), float(cmd[2]), float(cmd[3])), thrust_sat, att_sat
+            sp = RatesSetpoint(thrust, p, q, r)
+            return (t, p, q, r), sp, (thrust, p, q, r), thrust_sat, att_sat
         # attitude: the tilt is commanded about the current heading; re-express it for the yaw
         # the setpoint carries (the reference's), so the thrust points where the law wants.
         lim = self.max_tilt_rad
-        phi = min(max(float(u[1]), -lim), lim)
-        theta = min(max(float(u[2]), -lim), lim)
+        phi = min(max(u[1], -lim), lim)
+        theta = min(max(u[2], -lim), lim)
         att_sat = phi != u[1] or theta != u[2]
         phi_sp, theta_sp = retilt(phi, theta, psi - yaw_ref)
         quat = euler_to_quat(phi_sp, theta_sp, yaw_ref)
         thrust = t / self.max_collective_n
         sp = AttitudeSetpoint(thrust, quat)
-        cmd = np.array([t, phi, theta])
-        return cmd, sp, (thrust, float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])), thrust_sat, att_sat
+        return (t, phi, theta), sp, (thrust, float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])), thrust_sat, att_sat
 
 
 def retilt(phi: float, theta: float, dpsi: float) -> tuple[float, float]:

@@ -44,6 +44,7 @@ FLIGHT_SCHEMA = {
     "heartbeat_timeout_s": Field("float", default=3.0, checks=(in_range(0.5, 60.0),)),
     "connect_timeout_s": Field("float", default=15.0, checks=(positive,)),
     "arm_timeout_s": Field("float", default=10.0, checks=(positive,)),
+    "busy_poll_us": Field("float", default=0.0, checks=(in_range(0.0, 1e6),)),
 }
 
 
@@ -69,6 +70,9 @@ class FlightConfig:
     heartbeat_timeout_s: float = 3.0
     connect_timeout_s: float = 15.0
     arm_timeout_s: float = 10.0
+    # Poll the link without sleeping from this long (µs) before each state is due (pymavlink
+    # link); 0 sleeps until a datagram comes. Costs about busy_poll_us x rate of a core.
+    busy_poll_us: float = 0.0
 
     def options_for(self, trajectory: str) -> dict[str, Any]:
         """The options ``trajectory_options`` gives the named shape (a file: its "file" entry)."""

@@ -42,7 +42,7 @@ from .link import CommandResult, Link, LinkError, NoHeartbeatError
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
 from .link.px4 import ACK_TEMPORARILY_REJECTED, OFFBOARD
-from .loop import LoopStats, Pacer
+from .loop import GarbageOffPath, LoopStats, Pacer
 from .state import AttitudeSetpoint, Setpoint
 from .trajectory import Reference
 
@@ -374,64 +374,73 @@ class Flight:
         self._land_traj = None
         sq_err, n_err, max_err = 0.0, 0, 0.0
         try:
-            while True:
-                s = self._next_state(pacer, mark)
-                if s is None:
-                    continue
-                mark = s.mark
-                t0 = time.perf_counter()
-                st = link.status()
-                if st is None or st.heartbeat_age_s > fc.heartbeat_timeout_s:
-                    age = st.heartbeat_age_s if st else math.inf
-                    raise _Stop(ExitReason.VEHICLE_LOST,
-                                f"no vehicle HEARTBEAT for {age:.1f} s (heartbeat_timeout_s = "
-                                f"{fc.heartbeat_timeout_s:g})")
-                if self._stop_requests and not self._interrupted:
-                    self._on_interrupt(s)
-                t_v = s.vehicle_time_s
-                dt = min(max(t_v - last_tv, 0.0), 0.1)
-                last_tv = t_v
-                self._advance(s, st)
-                if self._phase is Phase.DONE:
-                    return
-                state = s.state
-                if self._phase in AIRBORNE:
-                    ref = self._reference(t_v)
+            with GarbageOffPath() as garbage:
+                while True:
+                    garbage.collect()
+                    s = self._next_state(pacer, mark)
+                    if s is None:
+                        continue
+                    mark = s.mark
+                    t0 = time.perf_counter()
+                    st = link.status()
+                    if st is None or st.heartbeat_age_s > fc.heartbeat_timeout_s:
+                        age = st.heartbeat_age_s if st else math.inf
+                        raise _Stop(ExitReason.VEHICLE_LOST,
+                                    f"no vehicle HEARTBEAT for {age:.1f} s (heartbeat_timeout_s = "
+                                    f"{fc.heartbeat_timeout_s:g})")
+                    if self._stop_requests and not self._interrupted:
+                        self._on_interrupt(s)
+                    t_v = s.vehicle_time_s
+                    dt = min(max(t_v - last_tv, 0.0), 0.1)
+                    last_tv = t_v
+                    self._advance(s, st)
+                    if self._phase is Phase.DONE:
+                        return
+                    state = s.state
+                    airborne = self._phase in AIRBORNE
+                    if airborne:
+                        ref = self._reference(t_v)
+                        try:
+                            sp = ctl.command(state, ref, dt)
+                        except ControllerError as e:
+                            raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+                    else:
+                        sp = idle_setpoint(self.mode, state.euler_rad[2])
+                    t1 = time.perf_counter()
                     try:
-                        sp, info = ctl.step(state, ref, dt)
-                    except ControllerError as e:
+                        link.send_setpoint(sp, int(round(t_v * 1000)))
+                    except NotFiniteSetpoint as e:
                         raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
-                    why = check_envelope(fc, self._home, state.position_ned_m, state.velocity_ned_m_s,
-                                         state.attitude_quat, check_min_altitude=self._phase is Phase.TRACK)
-                    if why:
-                        self.result.in_envelope = False
-                        raise _Stop(ExitReason.ENVELOPE, why)
-                else:
-                    ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
-                    sp = idle_setpoint(self.mode, state.euler_rad[2])
-                    info = idle_info(ctl, sp)
-                t1 = time.perf_counter()
-                try:
-                    link.send_setpoint(sp, int(round(t_v * 1000)))
-                except NotFiniteSetpoint as e:
-                    raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
-                except (LinkError, OSError) as e:
-                    raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
-                t2 = time.perf_counter()
-                if self._phase in AIRBORNE:
-                    # Bookkeeping for the report, after the send: off the state->setpoint path.
-                    tilt = math.degrees(tilt_from_quat(state.attitude_quat))
-                    self.result.max_tilt_deg = max(self.result.max_tilt_deg, tilt)
-                    if self._phase is Phase.TRACK:
-                        e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
-                        sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
-                age = state.age_s
-                # Timing statistics are those of the flying loop; on the ground the loop is
-                # paced on purpose and the figures would say nothing about the controller.
-                missed = self.stats.add(age, t1 - t0, t2 - t1) if self._phase in AIRBORNE else False
-                if self.log is not None:
-                    self.log.record_step(t_v, state, ref, info, age, t1 - t0, t2 - t1, missed,
-                                         self._phase.value)
+                    except (LinkError, OSError) as e:
+                        raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
+                    t2 = time.perf_counter()
+                    # From here on the step is off the state->setpoint path. The envelope is tested
+                    # on the state whose setpoint just left: a breach stops commanding before the
+                    # next state is read, one period after the check before the send would have.
+                    if airborne:
+                        info = ctl.last_info()
+                        why = check_envelope(fc, self._home, state.position_ned_m, state.velocity_ned_m_s,
+                                             state.attitude_quat, check_min_altitude=self._phase is Phase.TRACK)
+                        if why:
+                            self.result.in_envelope = False
+                            raise _Stop(ExitReason.ENVELOPE, why)
+                    else:
+                        ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
+                        info = idle_info(ctl, sp)
+                    if airborne:
+                        # Bookkeeping for the report.
+                        tilt = math.degrees(tilt_from_quat(state.attitude_quat))
+                        self.result.max_tilt_deg = max(self.result.max_tilt_deg, tilt)
+                        if self._phase is Phase.TRACK:
+                            e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
+                            sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
+                    age = state.age_s
+                    # Timing statistics are those of the flying loop; on the ground the loop is
+                    # paced on purpose and the figures would say nothing about the controller.
+                    missed = self.stats.add(age, t1 - t0, t2 - t1) if airborne else False
+                    if self.log is not None:
+                        self.log.record_step(t_v, state, ref, info, age, t1 - t0, t2 - t1, missed,
+                                             self._phase.value)
         except _Stop as stop:
             self._failsafe(stop)
             raise

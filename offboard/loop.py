@@ -6,6 +6,7 @@ to the next future tick instead of bursting to catch up.
 """
 from __future__ import annotations
 
+import gc
 import math
 import random
 from array import array
@@ -52,6 +53,71 @@ class Pacer:
         if delay > 0:
             self._sleep(delay)
         return missed
+
+
+class GarbageOffPath:
+    """The cyclic garbage collector, run where the loop says instead of at any allocation.
+
+    CPython collects its youngest generation every 700 container allocations, wherever they
+    happen: in a 1 kHz loop that is every few steps, often between a state's arrival and its
+    setpoint (10-50 µs, more for an older generation). Inside ``with GarbageOffPath() as gc_``
+    automatic collection is off and what existed before is frozen out of later collections
+    (``gc.freeze``); the loop calls ``gc_.collect()`` after each setpoint has left, which
+    collects with the same thresholds CPython would have used.
+    """
+
+    def __init__(self) -> None:
+        self._was_enabled = False
+        self.thresholds = gc.get_threshold()
+
+    def __enter__(self) -> "GarbageOffPath":
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+        gc.freeze()
+        return self
+
+    def collect(self) -> None:
+        t0, t1, t2 = self.thresholds
+        c0, c1, c2 = gc.get_count()
+        if t0 and c0 >= t0:
+            gc.collect(2 if c2 >= t2 else 1 if c1 >= t1 else 0)
+
+    def __exit__(self, *exc) -> None:
+        gc.unfreeze()
+        if self._was_enabled:
+            gc.enable()
+
+
+# Intervals between states longer than this (s) are gaps (a pause, a reconnect), not the
+# stream's period, and do not move the estimate.
+MAX_STREAM_PERIOD_S = 0.1
+PERIOD_SMOOTHING = 0.05
+
+
+class ArrivalClock:
+    """When the next state should arrive (``time.monotonic()`` s), from when the last ones did.
+
+    The stream's period is a running average of the intervals between fresh states, so a
+    busy-polling wait can sleep until shortly before the next one is due and poll from there.
+    Before two states have come, the next is due at once (``-inf``).
+    """
+
+    def __init__(self) -> None:
+        self.period_s: float | None = None
+        self.last_s: float | None = None
+
+    def observe(self, t_s: float) -> None:
+        """A fresh state arrived at ``t_s``."""
+        if self.last_s is not None:
+            dt = t_s - self.last_s
+            if 0.0 < dt < MAX_STREAM_PERIOD_S:
+                self.period_s = dt if self.period_s is None else self.period_s + PERIOD_SMOOTHING * (dt - self.period_s)
+        self.last_s = t_s
+
+    def next_s(self) -> float:
+        if self.last_s is None or self.period_s is None:
+            return -math.inf
+        return self.last_s + self.period_s
 
 
 @dataclass

@@ -41,11 +41,11 @@ class NaNAfter:
     def __getattr__(self, name):
         return getattr(self.inner, name)
 
-    def step(self, state, ref, dt_s):
-        sp, info = self.inner.step(state, ref, dt_s)
+    def command(self, state, ref, dt_s):
+        sp = self.inner.command(state, ref, dt_s)
         if self.poison.is_set():
             sp = RatesSetpoint(math.nan, sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s)
-        return sp, info
+        return sp
 
 
 def start(tmp_path, controller, vehicle_kw=None, fc=FC):

@@ -75,6 +75,10 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sync", choices=("timer", "state"), default="timer",
                    help="timer: fixed-rate loop on the monotonic clock (default); state: one step per fresh "
                    "state (use it against a simulator in lockstep or faster than real time)")
+    p.add_argument("--busy-poll-us", type=float, metavar="US",
+                   help="poll the link without sleeping from US microseconds before each state is due "
+                   "(pymavlink link; default: [flight] busy_poll_us, 0 = sleep until a datagram comes). "
+                   "Waking from sleep costs about 100 us on a VM; a value >= the period spins a whole core")
     p.add_argument("--no-feedforward", action="store_true",
                    help="drop the trajectory feedforward (to compare tracking with and without)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
@@ -142,6 +146,14 @@ def setup_flight(args) -> FlightSetup:
                                 feedforward=not getattr(args, "no_feedforward", False))
     except ValueError as e:
         raise ConfigError(cfg.path, "controller.design", str(e)) from None
+    busy = getattr(args, "busy_poll_us", None)
+    if busy is not None:
+        if not 0.0 <= busy <= 1e6:
+            raise ConfigError(cfg.path, "--busy-poll-us", f"must be in [0, 1e6] µs, got {busy:g}")
+        fc = dataclasses.replace(fc, busy_poll_us=float(busy))
+    if fc.busy_poll_us and getattr(args, "link", "pymavlink") != "pymavlink":
+        raise ConfigError(cfg.path, "flight.busy_poll_us", "busy polling needs --link pymavlink "
+                          "(MAVSDK reads the socket on its own thread); set it to 0 or drop --busy-poll-us")
     trajectory = args.trajectory or fc.trajectory
     check_trajectory(cfg, fc, trajectory)
     return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller)
@@ -178,6 +190,7 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
     log = FlightLog(log_dir, controller=setup.controller,
                     meta={"config": str(setup.cfg.path), "connect": connect, "link": backend,
                           "trajectory": setup.trajectory, "sync": "state" if sync_state else "timer",
+                          "busy_poll_us": setup.fc.busy_poll_us,
                           "signing": key_fingerprint(key) if key else "off"})
     del key
     t_log0 = time.monotonic()
@@ -189,6 +202,8 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
     link = None
     result = None
     try:
+        if setup.fc.busy_poll_us:
+            link_kwargs["busy_poll_s"] = setup.fc.busy_poll_us * 1e-6
         link = open_link(backend, connect, on_frame=log.record_mavlink,
                          on_notice=lambda line: say("trust", line), **link_kwargs)
         link_kwargs.pop("signing_key", None)

@@ -47,7 +47,11 @@ class StateAssembler:
 
     def __init__(self, clock=time.monotonic):
         self._clock = clock
-        self._cond = threading.Condition()
+        # Feeding takes the plain lock (no Python-level Condition frames on the hot path) and
+        # notifies only when a thread waits in wait_fresh (the MAVSDK backend's loop).
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._waiters = 0
         self._quat: np.ndarray | None = None
         self._rates = (0.0, 0.0, 0.0)
         self._pos: np.ndarray | None = None
@@ -67,8 +71,8 @@ class StateAssembler:
         only while no ATTITUDE_QUATERNION arrives."""
         # Plain floats: this runs in the receive thread once per message, and numpy's per-call
         # overhead on 3- and 4-vectors was most of the link's latency.
-        qw, qx, qy, qz = (float(c) for c in quat_wxyz)
-        p, q, r = (float(c) for c in rates_frd_rad_s)
+        qw, qx, qy, qz = map(float, quat_wxyz)
+        p, q, r = map(float, rates_frd_rad_s)
         n2 = qw * qw + qx * qx + qy * qy + qz * qz
         if not math.isfinite(n2 + p + q + r) or n2 < 1e-12:
             self.rejected += 1
@@ -76,7 +80,7 @@ class StateAssembler:
         n = math.sqrt(n2)
         quat_t, rates_t = (qw / n, qx / n, qy / n, qz / n), (p, q, r)
         now = self._clock()
-        with self._cond:
+        with self._lock:
             if quaternion:
                 self._quat_source_t = now
             elif now - self._quat_source_t < PREFERRED_SOURCE_HOLD_S:
@@ -88,7 +92,8 @@ class StateAssembler:
             self._rates = rates_t
             self._att_t, self._att_vt = now, float(vehicle_time_s)
             self._att_n += 1
-            self._cond.notify_all()
+            if self._waiters:
+                self._cond.notify_all()
 
     def attitude_euler(self, roll_rad, pitch_rad, yaw_rad, rates_frd_rad_s, vehicle_time_s):
         """ATTITUDE: Euler angles (3-2-1) and body rates."""
@@ -101,15 +106,15 @@ class StateAssembler:
     def position(self, pos_ned_m, vel_ned_m_s, vehicle_time_s: float, from_odometry: bool = False):
         """A local position and world-frame velocity (LOCAL_POSITION_NED, or ODOMETRY while no
         LOCAL_POSITION_NED arrives)."""
-        p = tuple(float(c) for c in pos_ned_m)
-        v = tuple(float(c) for c in vel_ned_m_s)
+        p = tuple(map(float, pos_ned_m))
+        v = tuple(map(float, vel_ned_m_s))
         if len(p) != 3 or len(v) != 3:
             raise ValueError(f"position and velocity need 3 components, got {p}, {v}")
         if not math.isfinite(sum(p) + sum(v)):
             self.rejected += 1
             return
         now = self._clock()
-        with self._cond:
+        with self._lock:
             if not from_odometry:
                 self._lpn_t = now
             elif now - self._lpn_t < PREFERRED_SOURCE_HOLD_S:
@@ -120,7 +125,8 @@ class StateAssembler:
             self._pos, self._vel = p, v
             self._pos_t, self._pos_vt = now, float(vehicle_time_s)
             self._pos_n += 1
-            self._cond.notify_all()
+            if self._waiters:
+                self._cond.notify_all()
 
     def odometry(self, pos_ned_m, quat_wxyz, vel_m_s, rates_frd_rad_s, vehicle_time_s,
                  velocity_frame: int):
@@ -146,14 +152,15 @@ class StateAssembler:
         return StateSample(state, max(self._att_vt, self._pos_vt), (self._att_n, self._pos_n))
 
     def is_fresh(self, mark: tuple[int, int] | None) -> bool:
-        """Whether a complete state newer than ``mark`` in both parts exists (cheap: no snapshot)."""
-        with self._cond:
-            return (self._quat is not None and self._pos is not None
-                    and (mark is None or (self._att_n > mark[0] and self._pos_n > mark[1])))
+        """Whether a complete state newer than ``mark`` in both parts exists (cheap: no snapshot,
+        no lock: it reads two counters that only grow, and the snapshot that follows takes the lock)."""
+        if mark is None:
+            return self._quat is not None and self._pos is not None
+        return self._att_n > mark[0] and self._pos_n > mark[1]
 
     def latest(self) -> StateSample | None:
         """The newest complete state with its ages as of now, or None before both parts came."""
-        with self._cond:
+        with self._lock:
             return self._snapshot_locked()
 
     def wait_fresh(self, mark: tuple[int, int] | None, timeout_s: float) -> StateSample | None:
@@ -167,5 +174,9 @@ class StateAssembler:
                 left = deadline - self._clock()
                 if left <= 0:
                     return None
-                self._cond.wait(left)
+                self._waiters += 1
+                try:
+                    self._cond.wait(left)
+                finally:
+                    self._waiters -= 1
 

@@ -2,8 +2,8 @@
 
 pymavlink decodes every frame through a generic byte-by-byte parser and builds a message object
 (about 25 µs per frame here); the loop needs two frames in (ATTITUDE_QUATERNION,
-LOCAL_POSITION_NED) and one out (SET_ATTITUDE_TARGET) per step. This module decodes those two
-and encodes that one with ``struct`` and a table CRC, byte for byte what pymavlink produces and
+LOCAL_POSITION_NED) and one out (SET_ATTITUDE_TARGET or SET_ACTUATOR_CONTROL_TARGET) per step.
+This module decodes those two and encodes those with ``struct`` and a table CRC, byte for byte what pymavlink produces and
 accepts (tests/test_fastpath.py checks it against pymavlink). Anything else — another message,
 a signed frame, MAVLink 1, a bad CRC or length — is not decoded here: the caller hands it to
 pymavlink, which counts and drops garbage as before.
@@ -20,7 +20,9 @@ HEADER_LEN = 10
 MSG_ID_ATTITUDE_QUATERNION = 31
 MSG_ID_LOCAL_POSITION_NED = 32
 MSG_ID_SET_ATTITUDE_TARGET = 82
-CRC_EXTRA = {MSG_ID_ATTITUDE_QUATERNION: 246, MSG_ID_LOCAL_POSITION_NED: 185, MSG_ID_SET_ATTITUDE_TARGET: 49}
+MSG_ID_SET_ACTUATOR_CONTROL_TARGET = 139
+CRC_EXTRA = {MSG_ID_ATTITUDE_QUATERNION: 246, MSG_ID_LOCAL_POSITION_NED: 185, MSG_ID_SET_ATTITUDE_TARGET: 49,
+             MSG_ID_SET_ACTUATOR_CONTROL_TARGET: 168}
 
 # Payloads in wire order (pymavlink's ordered fields); MAVLink 2 trims trailing zero bytes, so a
 # received payload is padded back to the full length before unpacking.
@@ -28,6 +30,7 @@ _ATTQ = struct.Struct("<Ifffffff4f")        # time_boot_ms, q1..q4, rates, repr_
 _ATTQ_BASE_LEN = 32                          # without the extension
 _LPN = struct.Struct("<Iffffff")             # time_boot_ms, x y z, vx vy vz
 _SAT = struct.Struct("<I4fffffBBB")          # time_boot_ms, q, roll/pitch/yaw rate, thrust, sys, comp, mask
+_SACT = struct.Struct("<Q8fBBB")             # time_usec, controls[8], group_mlx, sys, comp
 _HDR = struct.Struct("<BBBBBBBHB")           # stx len incompat compat seq sys comp msgid(lo16) msgid(hi8)
 
 
@@ -62,10 +65,12 @@ except ImportError:  # pragma: no cover - depends on the environment
     x25_crc = x25_crc_table
 
 
+_EXTRA_BYTE = tuple(bytes((i,)) for i in range(256))
+
+
 def frame_crc(header_and_payload: bytes, crc_extra: int) -> int:
     """The checksum of a frame: X.25 over everything after the STX byte, then ``crc_extra``."""
-    crc = x25_crc(memoryview(header_and_payload)[1:])
-    return x25_crc(bytes((crc_extra,)), crc)
+    return x25_crc(header_and_payload[1:] + _EXTRA_BYTE[crc_extra])
 
 
 def _checked_payload(frame: bytes, msg_id: int) -> bytes | None:
@@ -76,8 +81,8 @@ def _checked_payload(frame: bytes, msg_id: int) -> bytes | None:
     ln = frame[1]
     if n != HEADER_LEN + ln + 2:
         return None
-    crc = frame_crc(frame[:HEADER_LEN + ln], CRC_EXTRA[msg_id])
-    if (crc & 0xFF) != frame[-2] or (crc >> 8) != frame[-1]:
+    crc = x25_crc(frame[1:HEADER_LEN + ln] + _EXTRA_BYTE[CRC_EXTRA[msg_id]])
+    if crc != frame[-2] | (frame[-1] << 8):
         return None
     return frame[HEADER_LEN:HEADER_LEN + ln]
 
@@ -134,3 +139,11 @@ def encode_set_attitude_target(time_boot_ms: int, target_system: int, target_com
     payload = _SAT.pack(time_boot_ms & 0xFFFFFFFF, q0, q1, q2, q3, roll_rate_rad_s, pitch_rate_rad_s,
                         yaw_rate_rad_s, thrust, target_system, target_component, type_mask)
     return encode_frame(MSG_ID_SET_ATTITUDE_TARGET, payload, seq, sysid, compid)
+
+
+def encode_set_actuator_control_target(time_usec: int, group_mlx: int, target_system: int,
+                                       target_component: int, controls, seq: int, sysid: int,
+                                       compid: int) -> bytes:
+    """SET_ACTUATOR_CONTROL_TARGET (139) as pymavlink 2.4.50's common dialect packs it."""
+    payload = _SACT.pack(time_usec & 0xFFFFFFFFFFFFFFFF, *controls, group_mlx, target_system, target_component)
+    return encode_frame(MSG_ID_SET_ACTUATOR_CONTROL_TARGET, payload, seq, sysid, compid)

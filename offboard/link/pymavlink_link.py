@@ -12,10 +12,11 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from ..loop import ArrivalClock
 from ..state import Setpoint
 from . import CommandResult, LinkCounters, StreamResult, VehicleStatus
 from .assembler import StateAssembler, StateSample
-from .encode import encode_setpoint
+from .encode import encode_setpoint, setpoint_frame
 from .px4 import (CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND,
                   CMD_SET_MESSAGE_INTERVAL, FORCE_ARM_MAGIC, HOLD, LAND,
                   MODE_FLAG_CUSTOM_MODE_ENABLED, Px4Mode)
@@ -29,8 +30,14 @@ STREAMS = (("ATTITUDE_QUATERNION", mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, N
 class PymavlinkLink:
     name = "pymavlink"
 
-    def __init__(self, url: str, on_frame=None, **transport_kwargs):
+    def __init__(self, url: str, on_frame=None, busy_poll_s: float = 0.0, **transport_kwargs):
         self.transport = Transport(url, on_frame=on_frame, **transport_kwargs)
+        # Busy polling (see wait_fresh): poll the socket without sleeping from this long (s)
+        # before each state is due; 0 sleeps in select until a datagram comes.
+        if not (busy_poll_s >= 0.0 and math.isfinite(busy_poll_s)):
+            raise ValueError(f"busy_poll_s must be finite and >= 0, got {busy_poll_s}")
+        self.busy_poll_s = float(busy_poll_s)
+        self.arrivals = ArrivalClock()
         self.assembler = StateAssembler()
         self.commander = Commander(self.transport)
         self.transport.handlers.append(self._on_message)
@@ -91,21 +98,38 @@ class PymavlinkLink:
         tr, a = self.transport, self.assembler
         if not tr.can_pump:
             return a.wait_fresh(mark, timeout_s)
-        # Read the socket in this (the loop's) thread: see Transport.pump.
+        # Read the socket in this (the loop's) thread: see Transport.pump. Waking a process
+        # that sleeps in select costs about 100 µs on a VM (measured: bench/udp_echo.py), more
+        # than the rest of the step; busy polling from busy_poll_s before the state is due
+        # takes that off the path, for that share of a core.
         deadline = time.monotonic() + timeout_s
-        while not a.is_fresh(mark):
-            left = deadline - time.monotonic()
+        spin = self.busy_poll_s
+
+        def done() -> bool:
+            return a.is_fresh(mark)
+
+        while not done():
+            now = time.monotonic()
+            left = deadline - now
             if left <= 0:
                 return None
-            tr.pump(left)
-        return a.latest()
+            if spin and now >= self.arrivals.next_s() - spin:
+                tr.poll(done)
+            else:
+                tr.pump(min(left, self.arrivals.next_s() - spin - now) if spin else left, done)
+        s = a.latest()
+        self.arrivals.observe(s.state.time_s)
+        return s
 
     # --- sending -------------------------------------------------------------------------
 
     def send_setpoint(self, sp: Setpoint, time_boot_ms: int) -> None:
         tr = self.transport
-        msg = encode_setpoint(sp, tr.target_system or 1, tr.target_component or 1, time_boot_ms)
-        tr.send(msg)
+        ts, tc = tr.target_system or 1, tr.target_component or 1
+        if tr.signing:
+            tr.send(encode_setpoint(sp, ts, tc, time_boot_ms))
+        else:
+            tr.send_built(lambda seq, sysid, compid: setpoint_frame(sp, ts, tc, time_boot_ms, seq, sysid, compid))
         tr.counters.setpoints_sent += 1
 
     def stop_setpoints(self) -> None:

@@ -70,6 +70,7 @@ class Transport:
         self._threads: list[threading.Thread] = []
         self._last_hb: mavlink.MAVLink_heartbeat_message | None = None
         self._last_hb_t = 0.0
+        self._status_cache: tuple | None = None
         self._landed_state: int | None = None
         self._last_text = ""
         self.heartbeat_enabled = True
@@ -78,6 +79,9 @@ class Transport:
         self._signing_link_id = signing_link_id
         self.refusals = RefusalReporter(self.counters, on_notice)
         self._framer: DatagramFramer | None = None
+        self._signed = False             # signing is on (fixed at open)
+        self._rx_pending: list[tuple[bytes, float]] = []   # hot frames not yet logged (see _log_pending_rx)
+        self._rx_pending_lock = threading.Lock()
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -96,6 +100,7 @@ class Transport:
             self.counters.signing = enable_signing(self._conn.mav, self._signing_key,
                                                    self._signing_link_id, allow_unsigned=lambda _id: False)
             self._signing_key = None     # kept by pymavlink's signing state only
+            self._signed = True
         if DatagramFramer.applies_to(self._conn):
             self._framer = DatagramFramer(self._conn, self._on_truncated, self._on_foreign, self.counters)
         for target, name in ((self._rx_loop, "mavlink-rx"), (self._hb_loop, "mavlink-hb")):
@@ -107,6 +112,8 @@ class Transport:
         self._stop.set()
         for t in self._threads:
             t.join(timeout=1.0)
+        if self.on_frame is not None:
+            self._log_pending_rx()
         if self._conn is not None:
             try:
                 self._conn.close()
@@ -126,15 +133,43 @@ class Transport:
         with self._send_lock:
             buf = msg.pack(self._conn.mav)
             self._conn.mav.seq = (self._conn.mav.seq + 1) % 256
-            self._conn.write(buf)
+            self._write(buf)
         self._count_tx(msg.get_type(), buf)
+
+    @property
+    def signing(self) -> bool:
+        return self._signed
+
+    def send_built(self, build: Callable[[int, int, int], tuple[str, bytes]]) -> None:
+        """Send the unsigned frame ``build(seq, source_system, source_component)`` returns as
+        (message name, bytes), with the next sequence number; log it, count it. The loop's lean
+        path (no pymavlink message object); a signed link must use :meth:`send`."""
+        if self._conn is None:
+            raise LinkError("link not open")
+        with self._send_lock:
+            mav = self._conn.mav
+            msg_type, buf = build(mav.seq, mav.srcSystem, mav.srcComponent)
+            mav.seq = (mav.seq + 1) % 256
+            self._write(buf)
+        self._count_tx(msg_type, buf)
+
+    def _write(self, buf: bytes) -> None:
+        framer = self._framer
+        if framer is not None and framer.connected_to is not None:
+            # Kernel-filtered to the vehicle: one send, without pymavlink's loop over clients.
+            try:
+                self._conn.port.send(buf)
+            except OSError:      # as pymavlink's write: a lost datagram, not a dead link
+                pass
+        else:
+            self._conn.write(buf)
 
     def write_raw(self, buf: bytes, msg_type: str = "RAW") -> None:
         """Send bytes another MAVLink stack packed (MAVSDK), logging them like our own."""
         if self._conn is None or self._stop.is_set():
             return
         with self._send_lock:
-            self._conn.write(buf)
+            self._write(buf)
         self._count_tx(msg_type, buf)
 
     def _count_tx(self, msg_type: str, buf: bytes) -> None:
@@ -142,7 +177,21 @@ class Transport:
         key = f"tx.{msg_type}"
         self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
         if self.on_frame is not None:
-            self.on_frame(bytes(buf), time.time())
+            t_wall = time.time()
+            self._log_pending_rx()
+            self.on_frame(bytes(buf), t_wall)
+
+    def _log_pending_rx(self) -> None:
+        """Hand the hot frames received since the last call to ``on_frame``, in arrival order,
+        each with its arrival time. _fast_frame defers them so that writing the state's frames to
+        the log happens after the setpoint computed from them has left (at the next send), not
+        between their arrival and that send."""
+        if not self._rx_pending:
+            return
+        with self._rx_pending_lock:
+            pending, self._rx_pending = self._rx_pending, []
+        for data, t_wall in pending:
+            self.on_frame(data, t_wall)
 
     def _hb_loop(self) -> None:
         next_t = time.monotonic()
@@ -166,24 +215,30 @@ class Transport:
         messages take the lean decoder."""
         return self._conn is not None and bool(self.fast_handlers) and isinstance(self._conn, mavutil.mavudp)
 
-    def pump(self, timeout_s: float) -> int:
+    def pump(self, timeout_s: float, done: Callable[[], bool] | None = None) -> int:
         """Wait up to ``timeout_s`` for frames and dispatch them in the calling thread; returns
         how many. The loop calls this while it waits for a state: the state is then decoded and
         used by one thread, with no wake-up of another in between (one fewer thread hand-off per
-        step); meanwhile the receive thread stands aside."""
-        self._pump_until = time.monotonic() + PUMP_HOLD_S
-        conn = self._conn
-        n = self._drain(conn)
+        step); meanwhile the receive thread stands aside. With ``done``, it returns as soon as
+        ``done()`` is true after a frame (the state the caller waits for is complete), leaving
+        later frames for the next call."""
+        n = self.poll(done)
         if n:
             return n
         try:
-            select.select((conn.port,), (), (), max(0.0, timeout_s))
+            select.select((self._conn.port,), (), (), max(0.0, timeout_s))
         except (OSError, ValueError):
             return 0
-        return self._drain(conn)
+        return self._drain(self._conn, done)
 
-    def _drain(self, conn) -> int:
-        """Dispatch every frame that can be read now; how many."""
+    def poll(self, done: Callable[[], bool] | None = None) -> int:
+        """Dispatch, in the calling thread, the frames that can be read now, without waiting;
+        returns how many (see :meth:`pump`; a busy-polling loop calls this over and over)."""
+        self._pump_until = time.monotonic() + PUMP_HOLD_S
+        return self._drain(self._conn, done)
+
+    def _drain(self, conn, done: Callable[[], bool] | None = None) -> int:
+        """Dispatch every frame that can be read now (until ``done()``); how many."""
         fast = self.can_pump
         n = 0
         with self._rx_gate:
@@ -198,6 +253,8 @@ class Transport:
                 n += 1
                 if msg is not _FAST_DONE:
                     self._dispatch(msg)
+                if done is not None and done():
+                    return n
 
     def _rx_loop(self) -> None:
         conn = self._conn
@@ -222,7 +279,9 @@ class Transport:
         key = f"rx.{msg.get_type()}"
         self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
         if self.on_frame is not None:
-            self.on_frame(bytes(msg.get_msgbuf()), time.time())
+            t_wall = time.time()
+            self._log_pending_rx()
+            self.on_frame(bytes(msg.get_msgbuf()), t_wall)
         self._track(msg)
         if self.target_system is not None and (
                 msg.get_srcSystem() != self.target_system
@@ -251,6 +310,8 @@ class Transport:
         from the vehicle goes to its fast handler (_FAST_DONE); anything else goes to pymavlink
         exactly as ``recv_msg`` would (which counts and drops garbage and checks signatures)."""
         data = conn.recv()
+        if not data and not conn.mav.buf_len():
+            return None       # nothing came and nothing is left to parse (a busy poll's usual case)
         if data and self._fast_frame(conn, data):
             return _FAST_DONE
         if data and conn.first_byte:
@@ -263,8 +324,7 @@ class Transport:
     def _fast_frame(self, conn, data: bytes) -> bool:
         msg_id = fastpath.frame_msg_id(data)
         handler = self.fast_handlers.get(msg_id)
-        if (handler is None or data[5] != self.target_system or data[6] != self.target_component
-                or getattr(conn.mav.signing, "secret_key", None) is not None):
+        if handler is None or data[5] != self.target_system or data[6] != self.target_component or self._signed:
             return False       # not a hot message from our vehicle, or signing is on: pymavlink's
         decoded = FAST_DECODERS[msg_id](data)
         if decoded is None:
@@ -273,14 +333,16 @@ class Transport:
         c.rx_messages += 1
         if self._framer is not None:
             self._framer.vehicle_seen()       # as for any frame from the vehicle
-        key = FAST_KEYS[msg_id]
-        c.by_type[key] = c.by_type.get(key, 0) + 1
-        if self.on_frame is not None:
-            self.on_frame(data, time.time())
+        t_wall = time.time()
         try:
             handler(decoded)
         except (ValueError, TypeError, IndexError):
             c.rx_rejected += 1
+        key = FAST_KEYS[msg_id]
+        c.by_type[key] = c.by_type.get(key, 0) + 1
+        if self.on_frame is not None:
+            with self._rx_pending_lock:
+                self._rx_pending.append((data, t_wall))
         return True
 
     def from_vehicle(self, msg) -> bool:
@@ -330,12 +392,15 @@ class Transport:
             hb, t = self._last_hb, self._last_hb_t
         if hb is None:
             return None
-        return VehicleStatus(
-            system_id=hb.get_srcSystem(), component_id=hb.get_srcComponent(),
-            mode=Px4Mode.from_custom_mode(int(hb.custom_mode)),
-            armed=bool(hb.base_mode & MODE_FLAG_SAFETY_ARMED), system_status=int(hb.system_status),
-            heartbeat_age_s=time.monotonic() - t, landed_state=self._landed_state,
-            last_text=self._last_text)
+        # The loop asks every step; decode each HEARTBEAT once (one tuple: atomic across threads).
+        cache = self._status_cache
+        if cache is None or cache[0] is not hb:
+            cache = (hb, hb.get_srcSystem(), hb.get_srcComponent(), Px4Mode.from_custom_mode(int(hb.custom_mode)),
+                     bool(hb.base_mode & MODE_FLAG_SAFETY_ARMED), int(hb.system_status))
+            self._status_cache = cache
+        _, sysid, compid, mode, armed, system_status = cache
+        return VehicleStatus(sysid, compid, mode, armed, system_status, time.monotonic() - t,
+                             self._landed_state, self._last_text)
 
 
 ACK_TIMEOUT_S = 1.0
