@@ -106,3 +106,15 @@ def test_a_zero_trimmed_payload_decodes_to_zeros():
     frame = bytes(mavlink.MAVLink_local_position_ned_message(0, 0, 0, 0, 0, 0, 0).pack(sender()))
     assert frame[1] == 1                                      # pymavlink trimmed it to one byte
     assert fp.decode_local_position_ned(frame) == (0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+
+u64 = st.integers(0, 2**64 - 1)
+
+
+@settings(max_examples=300)
+@given(u64, u8, u8, u8, st.tuples(*[f32] * 8), u8, u8, u8)
+def test_set_actuator_control_target_is_pymavlinks_frame(t, group, ts, tc, controls, seq, sysid, compid):
+    expected = mavlink.MAVLink_set_actuator_control_target_message(t, group, ts, tc, list(controls)).pack(
+        sender(sysid, compid, seq))
+    got = fp.encode_set_actuator_control_target(t, group, ts, tc, controls, seq, sysid, compid)
+    assert got == bytes(expected)

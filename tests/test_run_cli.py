@@ -65,3 +65,37 @@ def test_no_vehicle_is_a_clear_message(tmp_path, capsys):
     out = json.loads(cap.out)
     assert out["reason"] == "NO_HEARTBEAT" and "udpin:0.0.0.0:14540" in out["detail"]
     assert "no HEARTBEAT" in cap.err
+
+
+def test_busy_polling_flies_the_same_sequence(tmp_path):
+    """--busy-poll-us: the loop polls the socket from 2 ms before each 100 Hz state is due
+    (a fifth of a core) instead of sleeping in select; the flight is the same."""
+    cfg = quick_config(tmp_path)
+    port = free_udp_port()
+    sim = Sim(cfg, port, lockstep=False, speed=1.0, log_path=tmp_path / "sim.log")
+    log_dir = tmp_path / "log"
+    try:
+        run = subprocess.run(OFFBOARD + ["run", "--config", str(cfg), "--connect", f"udpin:127.0.0.1:{port}",
+                                         "--trajectory", "hover", "--mode", "rates", "--busy-poll-us", "2000",
+                                         "--log-dir", str(log_dir), "--json"],
+                             capture_output=True, text=True, cwd=REPO, timeout=90)
+        assert run.returncode == 0, run.stderr
+        result = json.loads(run.stdout)
+        assert result["reason"] == "COMPLETE" and result["track_rms_position_error_m"] < 0.05
+        assert result["timing"]["steps"] > 100
+        assert json.loads((log_dir / "flight.json").read_text())["busy_poll_us"] == 2000.0
+        check_logs(log_dir)
+    finally:
+        sim.stop()
+
+
+def test_busy_polling_options_are_checked(tmp_path, capsys):
+    cfg = quick_config(tmp_path)
+    assert main(["run", "--config", str(cfg), "--busy-poll-us", "-5"]) == 2
+    assert "--busy-poll-us: must be in [0, 1e6]" in capsys.readouterr().err
+    assert main(["run", "--config", str(cfg), "--busy-poll-us", "500", "--link", "mavsdk"]) == 2
+    err = capsys.readouterr().err
+    assert "flight.busy_poll_us" in err and "--link pymavlink" in err
+    bad = quick_config(tmp_path, busy_poll_us=-1.0)
+    assert main(["run", "--config", str(bad)]) == 2
+    assert "flight.busy_poll_us" in capsys.readouterr().err
