@@ -10,6 +10,7 @@ the short bursts of a 1 kHz loop on a VM: the per-process figures are the reliab
 
     python -m bench.loop_steadiness                 # 60 s at 1000 Hz
     python -m bench.loop_steadiness --duration 20 --rate 500
+    python -m bench.loop_steadiness --busy-poll-us 300   # poll from 300 µs before each tick
     python -m bench.loop_steadiness --smoke         # 2 s
 """
 from __future__ import annotations
@@ -54,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=60.0, help="measured seconds (default 60)")
     p.add_argument("--rate", type=float, default=1000.0, help="loop and stream rate, Hz (default 1000)")
     p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
+    p.add_argument("--busy-poll-us", type=float, default=0.0,
+                   help="offboard's --busy-poll-us (default 0: sleep until due)")
     args = p.parse_args(argv)
     if args.smoke:
         args.duration = 2.0
@@ -65,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         argv_ = contender_argv("offboard-mavsdk" if args.link == "mavsdk" else "offboard", port, args.rate,
                                config, log_dir)
         argv_[argv_.index("--sync") + 1] = "timer"
+        if args.busy_poll_us:
+            argv_ += ["--busy-poll-us", f"{args.busy_poll_us:g}"]
         proc = subprocess.Popen(argv_, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         veh = BenchVehicle(port, args.rate, stream_after_peer=True)
         mark: dict = {}
@@ -111,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     per_core = [100.0 * (b1 - b0) / max(1, (t1 - t0)) for (b0, t0), (b1, t1) in zip(mark["cpu0"], mark["cpu1"])]
     timing = flight.get("timing", {})
     out = {"rate_hz": args.rate, "duration_s": args.duration, "link": args.link, "smoke": args.smoke,
+           "busy_poll_us": args.busy_poll_us,
            "setpoints": int(ts.size), "setpoints_per_s": ts.size / wall,
            "interval_us": summarize(intervals), "jitter_us": summarize(jitter),
            "intervals_over_2_periods": int((intervals > 2 * period_us).sum()),
@@ -133,7 +139,9 @@ def main(argv: list[str] | None = None) -> int:
             {"k": "offboard CPU (% of a core)", "v": out["offboard_cpu_percent_of_one_core"]},
             {"k": "bench vehicle CPU (% of a core)", "v": out["bench_vehicle_cpu_percent_of_one_core"]},
             *({"k": f"core {i} busy (%, /proc/stat)", "v": c} for i, c in enumerate(per_core))]
-    print(table(rows, [("k", f"{args.duration:g} s at {args.rate:g} Hz ({args.link})", "s"), ("v", "", ".1f")]))
+    title = f"{args.duration:g} s at {args.rate:g} Hz ({args.link}" + (
+        f", busy poll {args.busy_poll_us:g} µs)" if args.busy_poll_us else ")")
+    print(table(rows, [("k", title, "s"), ("v", "", ".1f")]))
     path = write_result("loop_steadiness", out, args.out)
     print(f"\nwrote {path}")
     return 0

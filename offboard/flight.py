@@ -362,7 +362,7 @@ class Flight:
 
     def _loop(self, first: StateSample) -> None:
         fc, link, ctl = self.fc, self.link, self.controller
-        pacer = None if self.sync_state else Pacer(self.rate_hz)
+        pacer = None if self.sync_state else Pacer(self.rate_hz, spin_s=fc.busy_poll_us * 1e-6)
         self._ground_pacer = Pacer(self.rate_hz)
         mark = None
         last_tv = first.vehicle_time_s

@@ -22,13 +22,19 @@ MAX_TIMING_SAMPLES = 50_000
 
 
 class Pacer:
-    """Wake at ``rate_hz`` on ``time.monotonic()``, without drift."""
+    """Wake at ``rate_hz`` on ``time.monotonic()``, without drift.
 
-    def __init__(self, rate_hz: float, clock=time.monotonic, sleep=time.sleep):
+    With ``spin_s`` > 0 it sleeps only until that long before each tick and polls the clock from
+    there: a sleeping thread wakes 50-150 µs late (timer slack, and a VM's wake-up), a polling
+    one within a microsecond or two, for that share of a core.
+    """
+
+    def __init__(self, rate_hz: float, clock=time.monotonic, sleep=time.sleep, spin_s: float = 0.0):
         if not MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ:
             raise ValueError(f"loop rate must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz, got {rate_hz:g}")
         self.period_s = 1.0 / rate_hz
         self._clock, self._sleep = clock, sleep
+        self.spin_s = max(0.0, float(spin_s))
         self._t0 = clock()
         self._k = 0
         self.missed_ticks = 0
@@ -50,8 +56,11 @@ class Pacer:
         self._k += 1
         self.missed_ticks += missed
         delay = target - self._clock()
-        if delay > 0:
-            self._sleep(delay)
+        if delay > self.spin_s:
+            self._sleep(delay - self.spin_s)
+        if self.spin_s:
+            while self._clock() < target:
+                pass
         return missed
 
 
