@@ -191,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.smoke:
         args.rates, args.runs, args.duration, args.warmup = [1000.0], 1, 0.5, 0.3
+        if args.busy_poll_us is None:
+            args.busy_poll_us = 100.0     # a tenth of a core, not a whole one: CI runs tests beside it
     workdir = Path(tempfile.mkdtemp(prefix="bench-latency-"))
     try:
         bench_config(workdir)

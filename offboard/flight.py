@@ -382,20 +382,9 @@ class Flight:
                         continue
                     mark = s.mark
                     t0 = time.perf_counter()
-                    st = link.status()
-                    if st is None or st.heartbeat_age_s > fc.heartbeat_timeout_s:
-                        age = st.heartbeat_age_s if st else math.inf
-                        raise _Stop(ExitReason.VEHICLE_LOST,
-                                    f"no vehicle HEARTBEAT for {age:.1f} s (heartbeat_timeout_s = "
-                                    f"{fc.heartbeat_timeout_s:g})")
-                    if self._stop_requests and not self._interrupted:
-                        self._on_interrupt(s)
                     t_v = s.vehicle_time_s
                     dt = min(max(t_v - last_tv, 0.0), 0.1)
                     last_tv = t_v
-                    self._advance(s, st)
-                    if self._phase is Phase.DONE:
-                        return
                     state = s.state
                     airborne = self._phase in AIRBORNE
                     if airborne:
@@ -414,9 +403,17 @@ class Flight:
                     except (LinkError, OSError) as e:
                         raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
                     t2 = time.perf_counter()
-                    # From here on the step is off the state->setpoint path. The envelope is tested
-                    # on the state whose setpoint just left: a breach stops commanding before the
-                    # next state is read, one period after the check before the send would have.
+                    # From here on the step is off the state->setpoint path: what the vehicle says
+                    # (HEARTBEAT), the envelope test on the state whose setpoint just left, the
+                    # log, and the phase logic that decides what the next state's setpoint will
+                    # be. A failsafe found here stops commanding before the next state is read,
+                    # one setpoint later than a test before the send would have.
+                    st = link.status()
+                    if st is None or st.heartbeat_age_s > fc.heartbeat_timeout_s:
+                        age = st.heartbeat_age_s if st else math.inf
+                        raise _Stop(ExitReason.VEHICLE_LOST,
+                                    f"no vehicle HEARTBEAT for {age:.1f} s (heartbeat_timeout_s = "
+                                    f"{fc.heartbeat_timeout_s:g})")
                     if airborne:
                         info = ctl.last_info()
                         why = check_envelope(fc, self._home, state.position_ned_m, state.velocity_ned_m_s,
@@ -441,6 +438,11 @@ class Flight:
                     if self.log is not None:
                         self.log.record_step(t_v, state, ref, info, age, t1 - t0, t2 - t1, missed,
                                              self._phase.value)
+                    if self._stop_requests and not self._interrupted:
+                        self._on_interrupt(s)
+                    self._advance(s, st)
+                    if self._phase is Phase.DONE:
+                        return
         except _Stop as stop:
             self._failsafe(stop)
             raise
@@ -492,7 +494,8 @@ class Flight:
         raise _Stop(ExitReason.REFUSED, f"{doing}: {res.describe()}{said}")
 
     def _advance(self, s: StateSample, st) -> None:
-        """Phase transitions; runs every step before the setpoint is computed."""
+        """Phase transitions; runs every step after its setpoint has left, and so decides what the
+        next state's setpoint will be (idle or the controller's, or none: a failsafe)."""
         fc, t_v = self.fc, s.vehicle_time_s
         ph = self._phase
         wall_in_phase = time.monotonic() - self._phase_wall0

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import gc
 import math
+import os
 import random
 from array import array
 import time
@@ -21,12 +22,23 @@ MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0
 MAX_TIMING_SAMPLES = 50_000
 
 
+def spin_yield() -> None:
+    """One turn of a busy-polling loop: let any other thread that is ready to run on this core
+    have it (sched_yield returns at once when none is), so polling takes only idle CPU time and a
+    simulator or another program on the same machine is not starved by it."""
+    _sched_yield()
+
+
+_sched_yield = getattr(os, "sched_yield", lambda: None)
+
+
 class Pacer:
     """Wake at ``rate_hz`` on ``time.monotonic()``, without drift.
 
     With ``spin_s`` > 0 it sleeps only until that long before each tick and polls the clock from
-    there: a sleeping thread wakes 50-150 µs late (timer slack, and a VM's wake-up), a polling
-    one within a microsecond or two, for that share of a core.
+    there (yielding to other ready threads, :func:`spin_yield`): a sleeping thread wakes 50-150 µs
+    late (timer slack, and a VM's wake-up), a polling one within a few microseconds, for that
+    share of a core.
     """
 
     def __init__(self, rate_hz: float, clock=time.monotonic, sleep=time.sleep, spin_s: float = 0.0):
@@ -60,7 +72,7 @@ class Pacer:
             self._sleep(delay - self.spin_s)
         if self.spin_s:
             while self._clock() < target:
-                pass
+                spin_yield()
         return missed
 
 

@@ -35,3 +35,31 @@ def test_garbage_off_path_collects_only_when_asked_and_restores():
         del junk
     assert gc.isenabled()
     assert gc.get_freeze_count() == 0
+
+
+class FakeClock:
+    def __init__(self):
+        self.t, self.slept, self.reads = 0.0, [], 0
+
+    def __call__(self):
+        self.reads += 1
+        self.t += 1e-6                       # each read takes a microsecond
+        return self.t
+
+    def sleep(self, s):
+        self.slept.append(s)
+        self.t += s
+
+
+def test_pacer_with_spin_sleeps_short_of_the_tick_then_polls_the_clock():
+    from offboard.loop import Pacer
+    clock = FakeClock()
+    p = Pacer(100.0, clock=clock, sleep=clock.sleep, spin_s=0.002)
+    clock.reads = 0
+    assert p.wait() == 0
+    assert len(clock.slept) == 1 and 0.0079 < clock.slept[0] < 0.0080     # 10 ms tick - 2 ms spin
+    assert clock.t >= p._t0 + 0.010 and clock.reads > 1000                 # polled up to the tick
+    plain = Pacer(100.0, clock=clock, sleep=clock.sleep)
+    clock.slept.clear()
+    plain.wait()
+    assert len(clock.slept) == 1 and clock.slept[0] > 0.0099

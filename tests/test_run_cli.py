@@ -68,22 +68,24 @@ def test_no_vehicle_is_a_clear_message(tmp_path, capsys):
 
 
 def test_busy_polling_flies_the_same_sequence(tmp_path):
-    """--busy-poll-us: the loop polls the socket from 2 ms before each 100 Hz state is due
-    (a fifth of a core) instead of sleeping in select; the flight is the same."""
+    """--busy-poll-us: the loop polls the socket from 0.5 ms before each 100 Hz state is due
+    instead of sleeping in select; the flight is the same. The simulator runs in lockstep: a
+    poller on a loaded 2-core test machine can starve a real-time simulator of CPU, which then
+    falls behind and flies late setpoints (docs/flight.md says so)."""
     cfg = quick_config(tmp_path)
     port = free_udp_port()
-    sim = Sim(cfg, port, lockstep=False, speed=1.0, log_path=tmp_path / "sim.log")
+    sim = Sim(cfg, port, log_path=tmp_path / "sim.log")
     log_dir = tmp_path / "log"
     try:
         run = subprocess.run(OFFBOARD + ["run", "--config", str(cfg), "--connect", f"udpin:127.0.0.1:{port}",
-                                         "--trajectory", "hover", "--mode", "rates", "--busy-poll-us", "2000",
-                                         "--log-dir", str(log_dir), "--json"],
+                                         "--trajectory", "hover", "--mode", "rates", "--busy-poll-us", "500",
+                                         "--sync", "state", "--log-dir", str(log_dir), "--json"],
                              capture_output=True, text=True, cwd=REPO, timeout=90)
         assert run.returncode == 0, run.stderr
         result = json.loads(run.stdout)
         assert result["reason"] == "COMPLETE" and result["track_rms_position_error_m"] < 0.05
         assert result["timing"]["steps"] > 100
-        assert json.loads((log_dir / "flight.json").read_text())["busy_poll_us"] == 2000.0
+        assert json.loads((log_dir / "flight.json").read_text())["busy_poll_us"] == 500.0
         check_logs(log_dir)
     finally:
         sim.stop()

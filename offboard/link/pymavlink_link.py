@@ -12,7 +12,7 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from ..loop import ArrivalClock
+from ..loop import ArrivalClock, spin_yield
 from ..state import Setpoint
 from . import CommandResult, LinkCounters, StreamResult, VehicleStatus
 from .assembler import StateAssembler, StateSample
@@ -114,7 +114,8 @@ class PymavlinkLink:
             if left <= 0:
                 return None
             if spin and now >= self.arrivals.next_s() - spin:
-                tr.poll(done)
+                if not tr.poll(done):
+                    spin_yield()
             else:
                 tr.pump(min(left, self.arrivals.next_s() - spin - now) if spin else left, done)
         s = a.latest()
