@@ -99,9 +99,10 @@ class PymavlinkLink:
         if not tr.can_pump:
             return a.wait_fresh(mark, timeout_s)
         # Read the socket in this (the loop's) thread: see Transport.pump. Waking a process
-        # that sleeps in select costs about 100 µs on a VM (measured: bench/udp_echo.py), more
-        # than the rest of the step; busy polling from busy_poll_s before the state is due
-        # takes that off the path, for that share of a core.
+        # that sleeps in select costs 50-150 µs on a VM (bench/loop_latency.py's
+        # vehicle_wake_us measures it on the other end), more than the rest of the step; busy
+        # polling from busy_poll_s before the state is due takes that off the path, for that
+        # share of a core.
         deadline = time.monotonic() + timeout_s
         spin = self.busy_poll_s
 
