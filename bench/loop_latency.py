@@ -6,8 +6,14 @@ LOCAL_POSITION_NED at the rate, one thread, timestamps on its own clock), for:
 - ``floor``: a bare pymavlink echo (bench/echo_floor.py): decode the state, encode a fixed setpoint;
 - ``offboard``: ``offboard run --mode rates --sync state`` (pymavlink link, the real controller,
   the flight sequence and its logs), setpoints taken while armed in OFFBOARD;
+- ``offboard-busy``: the same with ``--busy-poll-us`` (default: one period, i.e. the loop polls
+  its socket all the time instead of sleeping in select: a core);
 - ``offboard-mavsdk``: the same with ``--link mavsdk``;
 - ``mavsdk-echo``: a plain MAVSDK-Python script doing the echo (bench/mavsdk_echo.py).
+
+Times: a state is sent when the vehicle's sendto returns; a setpoint is received when the kernel
+queued it at the vehicle's socket (SO_TIMESTAMPNS; see bench/vehicle.py), so the bench vehicle's
+own wake-up is not counted against the contender (it is reported apart, ``vehicle_wake_us``).
 
 Matching: the floor and ``offboard`` echo the state's time_boot_ms in SET_ATTITUDE_TARGET. MAVSDK
 stamps its own: the MAVSDK echo computes its thrust from the altitude, in which the vehicle
@@ -165,6 +171,7 @@ def plot(samples: dict[str, list[float]], rate_hz: float, path: Path) -> None:
         a = np.sort(np.asarray(xs))
         ax.plot(a, 1.0 - np.arange(a.size) / a.size, label=f"{name} (p50 {np.median(a):.0f} µs)")
     ax.set_xscale("log")
+    ax.set_xlim(left=10.0)       # below 10 µs only the optimistic latest-state matching lands
     ax.set_yscale("log")
     ax.set_xlabel("state sent → setpoint received (µs), loopback")
     ax.set_ylabel("fraction of steps slower")

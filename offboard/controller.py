@@ -150,7 +150,10 @@ class Controller:
 
         self._idx = tuple(ERROR_NAMES.index(s) for s in states)
         self._integral = [0.0, 0.0, 0.0, 0.0]
-        self._u_rpt = np.zeros(self.G.shape[1])
+        # The mixer and allocation as rows of floats for the step (see _mix).
+        self._pinv_rows = tuple(tuple(r) for r in self.mixer.G_pinv.tolist())
+        self._G_rows = tuple(tuple(r) for r in self.G.tolist())
+        self._max_torques = tuple(float(x) for x in self.max_torques_n_m)
         self.max_position_error_m = self._position_error_limits()
         self.max_integral = self._integral_limits()
         self._integral_bounds = tuple(self.max_integral.tolist())
@@ -333,34 +336,37 @@ class Controller:
                         error_names=self.error_names, command_names=self.command_names,
                         rates_ff_rad_s=rates_ff)
 
-    def _mix(self, wrench: np.ndarray) -> np.ndarray:
-        """Rotor thrusts (N) for the wrench: Mixer.mix, short-cut when it would return the plain
-        pseudo-inverse (roll/pitch/collective and then yaw all fit), which is the common case and
-        ten times cheaper than the saturating search."""
-        P = self.mixer.G_pinv
-        np.dot(P[:, :3], wrench[:3], out=self._u_rpt)
-        u = self._u_rpt + P[:, 3] * wrench[3]
+    def _mix(self, wrench: list[float]) -> list[float]:
+        """Rotor thrusts (N) for the wrench [T, Mx, My, Mz]: Mixer.mix, short-cut when it would
+        return the plain pseudo-inverse (roll/pitch/collective and then yaw all fit), which is
+        the common case; in plain floats, which for a few rotors beats numpy's per-call cost."""
+        T, mx, my, mz = wrench
         umax = self.mixer.u_max
-        if (self._u_rpt.min() >= 0.0 and self._u_rpt.max() <= umax and u.min() >= 0.0 and u.max() <= umax):
-            return u
-        return self.mixer.mix(wrench)
+        rotors = []
+        for a, b, c, d in self._pinv_rows:
+            rpt = a * T + b * mx + c * my
+            u = rpt + d * mz
+            if not (0.0 <= rpt <= umax and 0.0 <= u <= umax):
+                return self.mixer.mix(np.array(wrench)).tolist()
+            rotors.append(u)
+        return rotors
 
     def _limit_and_encode(self, u: list[float], psi: float, yaw_ref: float):
         t_req = u[0]
         t = min(max(t_req, self.t_min_n), self.t_max_n)
         thrust_sat = t != t_req
         if self.mode == "thrust-torque":
-            wrench = np.array(u)
-            wrench[0] = t
+            wrench = [t, u[1], u[2], u[3]]
             rotors = self._mix(wrench)
-            achieved = self.G @ rotors
+            achieved = [math.fsum(g * r for g, r in zip(row, rotors)) for row in self._G_rows]
             tol = SAT_TOL * max(1.0, self.max_collective_n)
             thrust_sat = thrust_sat or abs(achieved[0] - t) > tol
-            att_sat = bool(np.any(np.abs(achieved[1:] - wrench[1:]) > SAT_TOL * self.max_torques_n_m + 1e-15))
-            norm = (achieved[1:] / self.max_torques_n_m).tolist()
-            thrust = float(achieved[0]) / self.max_collective_n
-            sp = ThrustTorqueSetpoint(thrust, norm[0], norm[1], norm[2])
-            return achieved, sp, (thrust, norm[0], norm[1], norm[2]), thrust_sat, att_sat
+            mt = self._max_torques
+            att_sat = any(abs(achieved[i] - wrench[i]) > SAT_TOL * mt[i - 1] + 1e-15 for i in (1, 2, 3))
+            norm = (achieved[1] / mt[0], achieved[2] / mt[1], achieved[3] / mt[2])
+            thrust = achieved[0] / self.max_collective_n
+            sp = ThrustTorqueSetpoint(thrust, *norm)
+            return achieved, sp, (thrust, *norm), thrust_sat, att_sat
         if self.mode == "rates":
             lim = self.max_rate_rad_s
             p, q, r = (min(max(v, -lim), lim) for v in u[1:])
