@@ -18,7 +18,10 @@ class Clock:
     speed: float = 1.0
     lockstep: bool = False
     step_s: float = 0.004
-    max_lag_s: float = 0.25
+    # A stalled simulator catches up at tens of times real time with the controller's last
+    # setpoint held: 250 ms of that flew a vehicle into a 45 deg tilt on a loaded test machine;
+    # 50 ms (a few control periods) keeps a stall a hiccup.
+    max_lag_s: float = 0.05
     wall0: float = field(default_factory=time.monotonic)
 
     def __post_init__(self):

@@ -252,7 +252,7 @@ def test_kill_9_of_sim_bridge_is_noticed_and_a_restarted_one_is_found_then_sigte
     d = result_of(scenarios, "killed")
     assert d["tracking"] and d["noticed"], d
     print(f"\nmeasured kill -9: noticed after {d['t_noticed_s']:.2f} s (heartbeat_timeout_s 3, "
-          f"state_max_age_s 0.25); restarted sim-bridge flying again after {d['t_refound_s']:.2f} s")
+          f"state_max_age_s 0.5); restarted sim-bridge flying again after {d['t_refound_s']:.2f} s")
     assert d["csv_rows_after_kill"] > 50                 # the log written up to the kill parses
     assert d["refound"], d.get("stderr")
     assert d["code"] == ExitReason.INTERRUPTED.code, d["stderr"]

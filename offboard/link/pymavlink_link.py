@@ -103,22 +103,19 @@ class PymavlinkLink:
         # vehicle_wake_us measures it on the other end), more than the rest of the step; busy
         # polling from busy_poll_s before the state is due takes that off the path, for that
         # share of a core.
+        # Each read takes every frame waiting, so the state used is the newest one there.
         deadline = time.monotonic() + timeout_s
         spin = self.busy_poll_s
-
-        def done() -> bool:
-            return a.is_fresh(mark)
-
-        while not done():
+        while not a.is_fresh(mark):
             now = time.monotonic()
             left = deadline - now
             if left <= 0:
                 return None
             if spin and now >= self.arrivals.next_s() - spin:
-                if not tr.poll(done):
+                if not tr.poll():
                     spin_yield()
             else:
-                tr.pump(min(left, self.arrivals.next_s() - spin - now) if spin else left, done)
+                tr.pump(min(left, self.arrivals.next_s() - spin - now) if spin else left)
         s = a.latest()
         self.arrivals.observe(s.state.time_s)
         return s

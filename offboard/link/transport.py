@@ -215,30 +215,28 @@ class Transport:
         messages take the lean decoder."""
         return self._conn is not None and bool(self.fast_handlers) and isinstance(self._conn, mavutil.mavudp)
 
-    def pump(self, timeout_s: float, done: Callable[[], bool] | None = None) -> int:
+    def pump(self, timeout_s: float) -> int:
         """Wait up to ``timeout_s`` for frames and dispatch them in the calling thread; returns
         how many. The loop calls this while it waits for a state: the state is then decoded and
         used by one thread, with no wake-up of another in between (one fewer thread hand-off per
-        step); meanwhile the receive thread stands aside. With ``done``, it returns as soon as
-        ``done()`` is true after a frame (the state the caller waits for is complete), leaving
-        later frames for the next call."""
-        n = self.poll(done)
+        step); meanwhile the receive thread stands aside."""
+        n = self.poll()
         if n:
             return n
         try:
             select.select((self._conn.port,), (), (), max(0.0, timeout_s))
         except (OSError, ValueError):
             return 0
-        return self._drain(self._conn, done)
+        return self._drain(self._conn)
 
-    def poll(self, done: Callable[[], bool] | None = None) -> int:
-        """Dispatch, in the calling thread, the frames that can be read now, without waiting;
+    def poll(self) -> int:
+        """Dispatch, in the calling thread, every frame that can be read now, without waiting;
         returns how many (see :meth:`pump`; a busy-polling loop calls this over and over)."""
         self._pump_until = time.monotonic() + PUMP_HOLD_S
-        return self._drain(self._conn, done)
+        return self._drain(self._conn)
 
-    def _drain(self, conn, done: Callable[[], bool] | None = None) -> int:
-        """Dispatch every frame that can be read now (until ``done()``); how many."""
+    def _drain(self, conn) -> int:
+        """Dispatch every frame that can be read now; how many."""
         fast = self.can_pump
         n = 0
         with self._rx_gate:
@@ -253,8 +251,6 @@ class Transport:
                 n += 1
                 if msg is not _FAST_DONE:
                     self._dispatch(msg)
-                if done is not None and done():
-                    return n
 
     def _rx_loop(self) -> None:
         conn = self._conn
