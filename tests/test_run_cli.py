@@ -12,16 +12,20 @@ from test_flight_sim import REPO, Sim, check_logs, free_udp_port, quick_config, 
 OFFBOARD = [sys.executable, "-m", "offboard"]
 
 
+def hover_argv(cfg, port: int, log_dir, *extra: str) -> list[str]:
+    """`offboard run` flying rates-mode hover against sim-bridge on ``port``, --json."""
+    return OFFBOARD + ["run", "--config", str(cfg), "--connect", f"udpin:127.0.0.1:{port}", "--trajectory",
+                       "hover", "--mode", "rates", "--sync", "state", "--log-dir", str(log_dir), "--json", *extra]
+
+
 def test_sigint_lands_disarms_and_flushes_the_logs(tmp_path):
     cfg = quick_config(tmp_path, options={"hover": {"duration_s": 60.0}})
     port = free_udp_port()
     sim = Sim(cfg, port, log_path=tmp_path / "sim.log")
     log_dir = tmp_path / "log"
     try:
-        proc = subprocess.Popen(OFFBOARD + ["run", "--config", str(cfg), "--connect", f"udpin:127.0.0.1:{port}",
-                                            "--trajectory", "hover", "--mode", "rates", "--sync", "state",
-                                            "--log-dir", str(log_dir), "--json"],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+        proc = subprocess.Popen(hover_argv(cfg, port, log_dir), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, cwd=REPO)
         try:
             assert wait_phase(log_dir, "track", 30.0)
             proc.send_signal(signal.SIGINT)
@@ -77,9 +81,7 @@ def test_busy_polling_flies_the_same_sequence(tmp_path):
     sim = Sim(cfg, port, log_path=tmp_path / "sim.log")
     log_dir = tmp_path / "log"
     try:
-        run = subprocess.run(OFFBOARD + ["run", "--config", str(cfg), "--connect", f"udpin:127.0.0.1:{port}",
-                                         "--trajectory", "hover", "--mode", "rates", "--busy-poll-us", "500",
-                                         "--sync", "state", "--log-dir", str(log_dir), "--json"],
+        run = subprocess.run(hover_argv(cfg, port, log_dir, "--busy-poll-us", "500"),
                              capture_output=True, text=True, cwd=REPO, timeout=90)
         assert run.returncode == 0, run.stderr
         result = json.loads(run.stdout)
