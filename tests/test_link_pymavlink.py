@@ -220,3 +220,53 @@ def test_url_forms():
     assert normalize_url("udpin://0.0.0.0:14540") == "udpin:0.0.0.0:14540"
     assert normalize_url("udpin:0.0.0.0:14540") == "udpin:0.0.0.0:14540"
     assert normalize_url("serial:///dev/ttyUSB0") == "/dev/ttyUSB0"
+
+
+class OdometryVehicle:
+    """Sends HEARTBEAT and only ODOMETRY (velocity in body FRD, as PX4's ODOMETRY does): no
+    ATTITUDE_QUATERNION, no LOCAL_POSITION_NED."""
+
+    def __init__(self, port: int, yaw_rad: float, vel_body=(1.0, 0.0, 0.0)):
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1,
+                                               source_component=1, dialect="common")
+        self.q = [math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)]
+        self.vel_body = vel_body
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._tx, daemon=True)
+        self._t.start()
+
+    def _tx(self):
+        t0, next_hb = time.monotonic(), 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                self.conn.mav.heartbeat_send(2, 12, 1, 0, 3)
+                next_hb = now + 0.5
+            self.conn.mav.odometry_send(int((now - t0) * 1e6), 1, 12, 4.0, -2.0, -1.5, self.q,
+                                        *self.vel_body, 0.01, 0.02, 0.03, [math.nan] * 21, [math.nan] * 21, 0, 0, 100)
+            time.sleep(0.01)
+
+    def close(self):
+        self._stop.set()
+        self._t.join(1)
+        self.conn.close()
+
+
+def test_odometry_alone_gives_the_state_with_body_velocity_turned_to_ned():
+    port = free_udp_port()
+    link = open_link("pymavlink", f"udpin:127.0.0.1:{port}")
+    vehicle = OdometryVehicle(port, yaw_rad=math.pi / 2)     # facing east, moving forward at 1 m/s
+    try:
+        link.connect(5.0)
+        s = link.wait_fresh(None, 3.0)
+        assert s is not None, "no state from ODOMETRY alone"
+        s = link.wait_fresh(s.mark, 1.0)
+        assert s is not None, "ODOMETRY must keep the state fresh"
+        np.testing.assert_allclose(s.state.position_ned_m, [4.0, -2.0, -1.5])
+        np.testing.assert_allclose(s.state.velocity_ned_m_s, [0.0, 1.0, 0.0], atol=1e-6)   # east
+        np.testing.assert_allclose(s.state.rates_frd_rad_s, [0.01, 0.02, 0.03], rtol=1e-6)
+        assert s.state.euler_rad[2] == pytest.approx(math.pi / 2, abs=1e-6)
+        assert link.counters.by_type.get("rx.ODOMETRY", 0) > 0
+    finally:
+        link.close()
+        vehicle.close()
