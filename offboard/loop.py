@@ -140,6 +140,14 @@ class ArrivalClock:
             return -math.inf
         return self.last_s + self.period_s
 
+    def polling(self, now_s: float, spin_s: float) -> bool:
+        """Whether a busy-polling wait should poll at ``now_s``: from ``spin_s`` before the next
+        state is due until one period after it. Outside that (the period not known yet, or the
+        state late by a whole period: lost, or the vehicle gone) it should sleep until a
+        datagram comes, so a dead link does not spin a core."""
+        nxt = self.next_s()
+        return nxt - spin_s <= now_s <= nxt + (self.period_s or 0.0)
+
 
 @dataclass
 class LoopStats:

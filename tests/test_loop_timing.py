@@ -63,3 +63,14 @@ def test_pacer_with_spin_sleeps_short_of_the_tick_then_polls_the_clock():
     clock.slept.clear()
     plain.wait()
     assert len(clock.slept) == 1 and clock.slept[0] > 0.0099
+
+
+def test_arrival_clock_polls_only_around_the_next_state():
+    c = ArrivalClock()
+    assert not c.polling(0.0, 1.0)                      # period unknown: sleep
+    for k in range(10):
+        c.observe(k * 0.001)                            # 1 kHz, last at 9 ms, next due at 10 ms
+    assert not c.polling(0.0095, 0.0003)                # too early: sleep until 9.7 ms
+    assert c.polling(0.0098, 0.0003) and c.polling(0.0105, 0.0003)
+    assert not c.polling(0.0115, 0.0003)                # a period late: lost or gone, sleep
+    assert c.polling(0.0095, 0.002)                     # wider than a period: all the time while it streams

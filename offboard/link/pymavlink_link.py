@@ -111,11 +111,12 @@ class PymavlinkLink:
             left = deadline - now
             if left <= 0:
                 return None
-            if spin and now >= self.arrivals.next_s() - spin:
+            if spin and self.arrivals.polling(now, spin):
                 if not tr.poll():
                     spin_yield()
             else:
-                tr.pump(min(left, self.arrivals.next_s() - spin - now) if spin else left)
+                until_poll = self.arrivals.next_s() - spin - now
+                tr.pump(min(left, until_poll) if spin and until_poll > 0 else left)
         s = a.latest()
         self.arrivals.observe(s.state.time_s)
         return s
