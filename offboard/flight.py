@@ -14,7 +14,9 @@ Sequence (each step checks the COMMAND_ACK *and* what the next HEARTBEAT says):
 
 Commands run on a worker thread so that the setpoint stream never pauses for an ACK.
 Setpoints are computed and sent only from a fresh state (see offboard.link.assembler): when the
-state stops, the stream stops, and the vehicle's own offboard-loss failsafe takes over.
+state stops, the stream stops, and the vehicle's own offboard-loss failsafe takes over. A step
+does only the reference and the controller between the state and its setpoint; the HEARTBEAT
+and envelope tests, the log and the phase logic (which decides the next setpoint) follow it.
 
 Failsafes: envelope breach (tilt, speed, altitude band, geofence box), stale state, NaN in the
 computation, lost vehicle heartbeat, the vehicle leaving OFFBOARD: stop commanding, ask the
@@ -421,16 +423,15 @@ class Flight:
                         if why:
                             self.result.in_envelope = False
                             raise _Stop(ExitReason.ENVELOPE, why)
-                    else:
-                        ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
-                        info = idle_info(ctl, sp)
-                    if airborne:
                         # Bookkeeping for the report.
                         tilt = math.degrees(tilt_from_quat(state.attitude_quat))
                         self.result.max_tilt_deg = max(self.result.max_tilt_deg, tilt)
                         if self._phase is Phase.TRACK:
                             e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
                             sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
+                    else:
+                        ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
+                        info = idle_info(ctl, sp)
                     age = state.age_s
                     # Timing statistics are those of the flying loop; on the ground the loop is
                     # paced on purpose and the figures would say nothing about the controller.
