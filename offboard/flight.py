@@ -396,7 +396,8 @@ class Flight:
                         except ControllerError as e:
                             raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
                     else:
-                        sp = idle_setpoint(self.mode, state.euler_rad[2])
+                        yaw = state.euler_rad[2]
+                        sp = idle_setpoint(self.mode, yaw)
                     t1 = time.perf_counter()
                     try:
                         link.send_setpoint(sp, int(round(t_v * 1000)))
@@ -430,7 +431,7 @@ class Flight:
                             e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
                             sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
                     else:
-                        ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
+                        ref = _hold_ref(state.position_ned_m, yaw)
                         info = idle_info(ctl, sp)
                     age = state.age_s
                     # Timing statistics are those of the flying loop; on the ground the loop is

@@ -76,7 +76,7 @@ def design_table(config: Config, d: Design) -> str:
         lines.append(f"  {name:<13}{' '.join(loop.states):<24}{loop.input:<6}{_fmt(loop.zeta, '.3f'):>6}"
                      f"{_fmt(loop.wn_rad_s):>10}{_fmt(loop.dominant.tau_s):>8}"
                      f"{_fmt(loop.overshoot_pct, '.1f') + ' %':>10}{_fmt(loop.settling_s):>9}  {poles}")
-    lines += ["", f"  loop gains (u = u_trim - K e):"]
+    lines += ["", "  loop gains (u = u_trim - K e):"]
     for name, loop in d.loops.items():
         gains = "  ".join(f"{s}={k:.5g}" for s, k in zip(loop.states, loop.K))
         lines.append(f"    {name:<13}{loop.input:<4} {gains}")

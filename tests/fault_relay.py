@@ -80,6 +80,10 @@ class FaultRelay:
         """Drop everything in both directions for ``duration_s``."""
         self._cut_until = time.monotonic() + duration_s
 
+    @property
+    def cutting(self) -> bool:
+        return time.monotonic() < self._cut_until
+
     def heal(self) -> None:
         self._cut_until = 0.0
         self.to_client = Faults()

@@ -29,3 +29,26 @@ def result_of(results: dict[str, dict], name: str) -> dict:
     d = results.get(name)
     assert d is not None and "error" not in d, d
     return d
+
+
+class InBackground:
+    """``fn(*args, **kwargs)`` on a thread of its own (a flight the test disturbs meanwhile);
+    ``result`` once it has returned, None before."""
+
+    def __init__(self, fn: Callable, *args, **kwargs):
+        self.result = None
+
+        def run():
+            self.result = fn(*args, **kwargs)
+
+        self.thread = threading.Thread(target=run, daemon=True)
+        self.thread.start()
+
+    def join(self, timeout_s: float):
+        """Wait up to ``timeout_s`` for the call to return; its result (None if it has not)."""
+        self.thread.join(timeout_s)
+        return self.result
+
+    @property
+    def alive(self) -> bool:
+        return self.thread.is_alive()

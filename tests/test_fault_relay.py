@@ -5,6 +5,7 @@ import time
 import pytest
 
 from fault_relay import FaultRelay
+from waiting import until
 
 
 @pytest.fixture
@@ -61,7 +62,7 @@ def test_loss_duplication_and_cut(ends):
     relay.cut(0.3)
     vehicle.sendto(b"lost", ("127.0.0.1", relay.vehicle_port))
     assert drain(client, 0.1) == []
-    time.sleep(0.25)
+    assert until(lambda: not relay.cutting, 1.0)
     vehicle.sendto(b"back", ("127.0.0.1", relay.vehicle_port))
     assert [d for d, _ in drain(client, 0.2)] == [b"back"]
 

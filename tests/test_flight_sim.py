@@ -12,10 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +23,8 @@ import tomlkit
 from offboard.flight import ExitReason
 from offboard.cli.demo import SimProcess, free_udp_port
 from offboard.logs import read_log
-from scenarios import result_of, run_concurrently
+from scenarios import InBackground, result_of, run_concurrently
+from waiting import until
 
 REPO = Path(__file__).resolve().parents[1]
 RATE_HZ = 100.0
@@ -95,18 +94,18 @@ class Sim(SimProcess):
         return self.lines[-1] if self.lines else {}
 
     def wait_status(self, pred, timeout_s: float) -> dict | None:
-        deadline = time.monotonic() + timeout_s
+        """The first status line from now on that satisfies ``pred`` (None at the deadline, or
+        once the simulator has exited and every line it printed was looked at)."""
         seen = 0
-        while time.monotonic() < deadline:
+
+        def look() -> dict | None:
+            nonlocal seen
             lines = self.lines[seen:]
             seen += len(lines)
-            for d in lines:
-                if pred(d):
-                    return d
-            if self.proc.poll() is not None and seen == len(self.lines):
-                return None
-            time.sleep(0.05)
-        return None
+            return next((d for d in lines if pred(d)), None)
+
+        return until(look, timeout_s, every_s=0.05,
+                     give_up=lambda: self.proc.poll() is not None and seen == len(self.lines))
 
     def kill(self) -> None:
         if self.proc.poll() is None:
@@ -159,13 +158,8 @@ def check_logs(log_dir: Path) -> "object":
 
 def wait_phase(log_dir: Path, phase: str, timeout_s: float) -> bool:
     """Wait until the flight's events.csv says it entered ``phase``."""
-    deadline = time.monotonic() + timeout_s
     path = log_dir / "events.csv"
-    while time.monotonic() < deadline:
-        if path.exists() and f",phase,{phase}\n" in path.read_text(encoding="utf-8"):
-            return True
-        time.sleep(0.02)
-    return False
+    return until(lambda: path.exists() and f",phase,{phase}\n" in path.read_text(encoding="utf-8"), timeout_s)
 
 
 def measured(what: str, result) -> None:
@@ -309,16 +303,13 @@ def _stale(tmp: Path) -> dict:
     relay = FaultRelay(client_port).start()
     sim = Sim(cfg, relay.vehicle_port, lockstep=False, log_path=tmp / "sim.log")
     try:
-        box: dict = {}
-        th = threading.Thread(target=lambda: box.update(r=fly(cfg, client_port, tmp / "log", mode="rates",
-                                                              trajectory="hover")))
-        th.start()
+        flight = InBackground(fly, cfg, client_port, tmp / "log", mode="rates", trajectory="hover")
         tracking = wait_phase(tmp / "log", "track", 30.0)
         relay.cut(60.0)
-        th.join(20.0)
+        flight.join(20.0)
         took_over = sim.wait_status(lambda d: d["failsafe"] or d["mode"] in ("AUTO.LAND", "AUTO.LOITER"), 10.0)
         down = sim.wait_status(lambda d: d["landed"] and not d["armed"], 30.0)
-        return {"r": box.get("r"), "tracking": tracking, "alive": th.is_alive(), "took_over": took_over,
+        return {"r": flight.result, "tracking": tracking, "alive": flight.alive, "took_over": took_over,
                 "down": down, "last": sim.last, "log": tmp / "log"}
     finally:
         sim.stop()
@@ -330,14 +321,11 @@ def _killed(tmp: Path) -> dict:
     port = free_udp_port()
     sim = Sim(cfg, port, lockstep=False, log_path=tmp / "sim.log")
     try:
-        box: dict = {}
-        th = threading.Thread(target=lambda: box.update(r=fly(cfg, port, tmp / "log", mode="thrust-torque",
-                                                              trajectory="hover")))
-        th.start()
+        flight = InBackground(fly, cfg, port, tmp / "log", mode="thrust-torque", trajectory="hover")
         tracking = wait_phase(tmp / "log", "track", 30.0)
         sim.kill()
-        th.join(20.0)
-        return {"r": box.get("r"), "tracking": tracking, "alive": th.is_alive(), "log": tmp / "log"}
+        flight.join(20.0)
+        return {"r": flight.result, "tracking": tracking, "alive": flight.alive, "log": tmp / "log"}
     finally:
         sim.stop()
 

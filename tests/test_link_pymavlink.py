@@ -21,6 +21,7 @@ from offboard.link.encode import NotFiniteSetpoint, TYPE_MASK_ATTITUDE, TYPE_MAS
 from offboard.link.px4 import HOLD, OFFBOARD, Px4Mode  # noqa: E402
 from offboard.state import AttitudeSetpoint, RatesSetpoint, ThrustTorqueSetpoint  # noqa: E402
 from offboard.cli.demo import free_udp_port
+from waiting import until
 
 
 class TinyVehicle:
@@ -98,12 +99,7 @@ class TinyVehicle:
 
 
 def wait_for(cond, timeout_s=5.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
+    return until(cond, timeout_s, every_s=0.01)
 
 
 @pytest.fixture

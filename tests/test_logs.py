@@ -23,6 +23,7 @@ from offboard.logs import (CSV_NAME, EVENTS_NAME, META_NAME, TLOG_NAME, FlightLo
                            tlog_record)
 from offboard.state import VehicleState
 from offboard.trajectory import Hover
+from waiting import until
 
 ROOT = Path(__file__).resolve().parent.parent
 CFG = load_config(ROOT / "configs" / "sih_quadx.toml")
@@ -238,10 +239,8 @@ def test_what_a_stalled_loop_logged_reaches_the_disk_without_further_calls(tmp_p
             log.record_step(0.01 * k, state_at([0, 0, -2]), ref, info, 0.0, 1e-5)
         log.record_mavlink(frames(1)[0][1], time.time())
         # No more records and no close: the flusher thread alone must get them to the file.
-        deadline = time.monotonic() + 10.0
-        while len((tmp_path / CSV_NAME).read_text().splitlines()) < 11 or (tmp_path / TLOG_NAME).stat().st_size == 0:
-            assert time.monotonic() < deadline, "background flush did not happen"
-            time.sleep(0.01)
+        assert until(lambda: len((tmp_path / CSV_NAME).read_text().splitlines()) >= 11
+                     and (tmp_path / TLOG_NAME).stat().st_size > 0, 10.0, every_s=0.01), "background flush did not happen"
     finally:
         log.close()
     assert len(read_log(tmp_path)) == 10

@@ -7,7 +7,6 @@ import math
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -19,18 +18,9 @@ from mavsdk.plugins.action import Action  # noqa: E402
 from mavsdk.plugins.offboard import AttitudeRate, Offboard  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, Telemetry  # noqa: E402
 from offboard.cli.demo import free_udp_port
+from waiting import until
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def poll(fn, timeout_s: float, every_s: float = 0.05):
-    """fn() until it is truthy or timeout_s passes; the last value."""
-    end = time.monotonic() + timeout_s
-    value = fn()
-    while not value and time.monotonic() < end:
-        time.sleep(every_s)
-        value = fn()
-    return value
 
 
 @pytest.fixture
@@ -67,7 +57,7 @@ def test_mavsdk_flies_offboard_on_attitude_rates(sim_on_port):
                         h.is_magnetometer_calibration_ok, h.is_local_position_ok, h.is_global_position_ok,
                         h.is_home_position_ok, h.is_armable)) and h
 
-        assert poll(healthy, 15.0), tel.health()
+        assert until(healthy, 15.0, every_s=0.05), tel.health()
         pos = tel.position()
         assert pos.latitude_deg == pytest.approx(47.397742, abs=1e-6)
         assert pos.longitude_deg == pytest.approx(8.545594, abs=1e-6)
@@ -77,22 +67,22 @@ def test_mavsdk_flies_offboard_on_attitude_rates(sim_on_port):
         assert tel.flight_mode() == FlightMode.HOLD and not tel.armed()
 
         act.arm()
-        assert poll(tel.armed, 3.0)
+        assert until(tel.armed, 3.0, every_s=0.05)
         off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.68))
         off.start()
-        assert poll(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 3.0)
-        assert poll(lambda: tel.position().relative_altitude_m > 2.0, 10.0), tel.position()
+        assert until(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 3.0, every_s=0.05)
+        assert until(lambda: tel.position().relative_altitude_m > 2.0, 10.0, every_s=0.05), tel.position()
         assert tel.in_air()
         att = tel.attitude_euler()
         assert abs(att.roll_deg) < 3.0 and abs(att.pitch_deg) < 3.0   # a level climb on zero rates
 
         off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.61))
         off.stop()
-        assert poll(lambda: tel.flight_mode() == FlightMode.HOLD, 3.0)
+        assert until(lambda: tel.flight_mode() == FlightMode.HOLD, 3.0, every_s=0.05)
         height = tel.position().relative_altitude_m
         act.land()
-        assert poll(lambda: tel.flight_mode() == FlightMode.LAND, 3.0)
-        assert poll(lambda: not tel.armed(), 5.0 + height / 1.5), tel.position()
+        assert until(lambda: tel.flight_mode() == FlightMode.LAND, 3.0, every_s=0.05)
+        assert until(lambda: not tel.armed(), 5.0 + height / 1.5, every_s=0.05), tel.position()
         assert not tel.in_air()
         assert math.isclose(tel.position().relative_altitude_m, 0.0, abs_tol=0.01)
     finally:

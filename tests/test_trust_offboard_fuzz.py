@@ -25,7 +25,8 @@ from pymavlink.generator.mavcrc import x25crc
 
 from offboard.link.pymavlink_link import PymavlinkLink
 from test_flight_sim import free_udp_port
-from test_trust_offboard_helpers import TinyVehicle, until
+from test_trust_offboard_helpers import TinyVehicle
+from waiting import until
 
 FUZZ = settings(max_examples=50, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])

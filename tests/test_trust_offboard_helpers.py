@@ -6,10 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
-import sys
-import threading
-import time
 from pathlib import Path
 
 from pymavlink import mavutil
@@ -18,7 +14,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from offboard.link import LinkCounters
 from offboard.link.trust import RefusalReporter
 from offboard.signing import SigningCounters, enable_signing
-from test_flight_sim import REPO, RATE_HZ, Sim
+from test_flight_sim import Sim
 
 MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4 = 2, 12
 
@@ -59,18 +55,6 @@ class TinyVehicle:
 
     def close(self) -> None:
         self.conn.close()
-
-
-def until(pred, timeout_s: float, poke=None, every_s: float = 0.02) -> bool:
-    """Wait for ``pred()`` with a deadline, calling ``poke()`` between looks."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if poke is not None:
-            poke()
-        if pred():
-            return True
-        time.sleep(every_s)
-    return pred()
 
 
 class TrustSim(Sim):

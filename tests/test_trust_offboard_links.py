@@ -22,7 +22,6 @@ import json
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -32,9 +31,13 @@ from pymavlink import mavutil
 from fault_relay import FaultRelay, Faults
 from offboard.flight import ExitReason
 from offboard.logs import read_log
-from scenarios import result_of, run_concurrently
+from scenarios import InBackground, result_of, run_concurrently
 from test_flight_sim import FAST_FAILSAFE, REPO, check_logs, free_udp_port, quick_config, wait_phase
 from test_trust_offboard_helpers import TrustSim, events, fly, result_json
+from waiting import until
+
+# What reading a log file that is still being written may raise: look again.
+PARTIAL_FILE = (FileNotFoundError, ValueError, IndexError)
 
 LOSS, JITTER_S = 0.20, 0.020
 # Measured on this machine over repeated runs (see the report): rms about 0.03 m, max about 0.09 m
@@ -44,26 +47,13 @@ LOSSY_RMS_BOUND_M, LOSSY_MAX_BOUND_M = 0.15, 0.40
 
 def _wait_event(log_dir: Path, kind: str, timeout_s: float, after: int = 0) -> bool:
     """Until events.csv has more than ``after`` rows of ``kind``."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if sum(1 for e in events(log_dir) if e[1] == kind) > after:
-                return True
-        except (FileNotFoundError, ValueError, IndexError):
-            pass
-        time.sleep(0.01)
-    return False
+    return bool(until(lambda: sum(1 for e in events(log_dir) if e[1] == kind) > after, timeout_s,
+                      every_s=0.01, retry_on=PARTIAL_FILE))
 
 
 def _status_after(sim, start: int, pred, timeout_s: float) -> dict | None:
     """The first status line from index ``start`` on that satisfies ``pred`` (None at the deadline)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        for d in sim.lines[start:]:
-            if pred(d):
-                return d
-        time.sleep(0.02)
-    return None
+    return until(lambda: next((d for d in sim.lines[start:] if pred(d)), None), timeout_s)
 
 
 def _lossy(tmp: Path) -> dict:
@@ -90,10 +80,7 @@ def _cut(tmp: Path) -> dict:
     sim = TrustSim(cfg, relay.vehicle_port, [], lockstep=False, log_path=tmp / "sim.log")
     log_dir = tmp / "log"
     try:
-        box: dict = {}
-        th = threading.Thread(target=lambda: box.update(r=fly(cfg, client_port, log_dir, reconnect=1,
-                                                              reconnect_wait_s=30.0)))
-        th.start()
+        flight = InBackground(fly, cfg, client_port, log_dir, reconnect=1, reconnect_wait_s=30.0)
         tracking = wait_phase(log_dir, "track", 30.0)
         t_cut = time.monotonic()
         n_lines = len(sim.lines)
@@ -102,9 +89,9 @@ def _cut(tmp: Path) -> dict:
         t_noticed = time.monotonic() - t_cut
         sim_failsafe = _status_after(sim, n_lines, lambda d: d["failsafe"], 5.0)
         t_sim_failsafe = time.monotonic() - t_cut
-        th.join(60.0)
-        return {"r": box.get("r"), "tracking": tracking, "noticed": noticed, "t_noticed_s": t_noticed,
-                "sim_failsafe": sim_failsafe, "t_sim_failsafe_s": t_sim_failsafe, "alive": th.is_alive(),
+        flight.join(60.0)
+        return {"r": flight.result, "tracking": tracking, "noticed": noticed, "t_noticed_s": t_noticed,
+                "sim_failsafe": sim_failsafe, "t_sim_failsafe_s": t_sim_failsafe, "alive": flight.alive,
                 "down": sim.wait_status(lambda d: d["landed"] and not d["armed"], 10.0), "log": log_dir,
                 "relay": relay.stats}
     finally:
@@ -150,15 +137,9 @@ def _killed(tmp: Path) -> dict:
 
 def _csv_has_phase(log_dir: Path, phase: str, timeout_s: float) -> bool:
     """Until the flushed controller.csv holds rows of ``phase``."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if phase in set(read_log(log_dir).phase):
-                return True
-        except Exception:   # a CSV being written may end mid-line: look again
-            pass
-        time.sleep(0.05)
-    return False
+    # A CSV being written may end mid-line: look again.
+    return bool(until(lambda: phase in set(read_log(log_dir).phase), timeout_s, every_s=0.05,
+                      retry_on=(Exception,)))
 
 
 def _offboard_killed(tmp: Path) -> dict:
@@ -194,15 +175,8 @@ def _offboard_killed(tmp: Path) -> dict:
 
 def _wait_track_again(log_dir: Path, timeout_s: float) -> bool:
     """Until the second flight is on its trajectory (two 'track' phases in events.csv)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if sum(1 for e in events(log_dir) if e[1] == "phase" and e[2] == "track") >= 2:
-                return True
-        except (FileNotFoundError, ValueError, IndexError):
-            pass
-        time.sleep(0.02)
-    return False
+    return bool(until(lambda: sum(1 for e in events(log_dir) if e[1] == "phase" and e[2] == "track") >= 2,
+                      timeout_s, retry_on=PARTIAL_FILE))
 
 
 @pytest.fixture(scope="module")

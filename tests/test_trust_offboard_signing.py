@@ -21,7 +21,8 @@ from offboard.link import NoHeartbeatError
 from offboard.link.pymavlink_link import PymavlinkLink
 from offboard.signing import key_fingerprint
 from test_flight_sim import REPO, check_logs, free_udp_port, quick_config
-from test_trust_offboard_helpers import TinyVehicle, TrustSim, events, fly, result_json, until, write_key
+from test_trust_offboard_helpers import TinyVehicle, TrustSim, events, fly, result_json, write_key
+from waiting import until
 
 
 class Streaming:

@@ -1,6 +1,5 @@
 """`offboard tune` as a user runs it: the table (golden file), --json keys, overrides, --plot, --write."""
 import json
-import os
 import shutil
 import subprocess
 import sys

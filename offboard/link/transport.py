@@ -176,6 +176,11 @@ class Transport:
         self.counters.tx_messages += 1
         key = f"tx.{msg_type}"
         self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
+        self._log_frame(buf)
+
+    def _log_frame(self, buf) -> None:
+        """Hand one frame sent or received (not a deferred hot one) to ``on_frame``, after the
+        deferred hot frames that came before it."""
         if self.on_frame is not None:
             t_wall = time.time()
             self._log_pending_rx()
@@ -274,10 +279,7 @@ class Transport:
         self.counters.rx_messages += 1
         key = f"rx.{msg.get_type()}"
         self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
-        if self.on_frame is not None:
-            t_wall = time.time()
-            self._log_pending_rx()
-            self.on_frame(bytes(msg.get_msgbuf()), t_wall)
+        self._log_frame(msg.get_msgbuf())
         self._track(msg)
         if self.target_system is not None and (
                 msg.get_srcSystem() != self.target_system
