@@ -61,6 +61,27 @@ def table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]
     return "\n".join(lines)
 
 
+def cpu_steal() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all cores from /proc/stat (Linux; None elsewhere). Steal is
+    time the hypervisor ran something else while this VM's vCPU wanted to run: the noise a
+    shared VM adds to every timing, measured."""
+    try:
+        for line in Path("/proc/stat").read_text().splitlines():
+            if line.startswith("cpu "):
+                v = [int(x) for x in line.split()[1:]]
+                return (v[7] if len(v) > 7 else 0), sum(v[:8])
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """Share of CPU time stolen by the hypervisor between two :func:`cpu_steal` readings (%)."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return 100.0 * (after[0] - before[0]) / (after[1] - before[1])
+
+
 def parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--smoke", action="store_true", help="a run of seconds that checks the benchmark works")

@@ -4,6 +4,9 @@ On loopback, against the bench vehicle (bench/vehicle.py: ATTITUDE_QUATERNION +
 LOCAL_POSITION_NED at the rate, one thread, timestamps on its own clock), for:
 
 - ``floor``: a bare pymavlink echo (bench/echo_floor.py): decode the state, encode a fixed setpoint;
+- ``lean-busy``: the least a Python loop with our controller can do (bench/echo_lean.py): one
+  busy-polling thread, the lean decoder, the rates controller, the lean encoder, nothing else; a
+  lower bound for ``offboard-busy``;
 - ``offboard``: ``offboard run --mode rates --sync state`` (pymavlink link, the real controller,
   the flight sequence and its logs), setpoints taken while armed in OFFBOARD;
 - ``offboard-busy``: the same with ``--busy-poll-us`` (default: one period, i.e. the loop polls
@@ -15,7 +18,11 @@ Times: a state is sent when the vehicle's sendto returns; a setpoint is received
 queued it at the vehicle's socket (SO_TIMESTAMPNS; see bench/vehicle.py), so the bench vehicle's
 own wake-up is not counted against the contender (it is reported apart, ``vehicle_wake_us``).
 
-Matching: the floor and ``offboard`` echo the state's time_boot_ms in SET_ATTITUDE_TARGET. MAVSDK
+Each run records the host's steal time (``host_steal_percent``, from /proc/stat: the share of
+CPU time the hypervisor gave to other guests while ours wanted it), so a figure carries how
+noisy the machine was while it was taken.
+
+Matching: the floor, the lean echo and ``offboard`` echo the state's time_boot_ms in SET_ATTITUDE_TARGET. MAVSDK
 stamps its own: the MAVSDK echo computes its thrust from the altitude, in which the vehicle
 encodes a tag of the state (exact match); for ``offboard-mavsdk`` each setpoint is matched to the
 latest state sent before it (the first setpoint after each state; later ones count as re-sends),
@@ -39,12 +46,13 @@ import tomlkit
 
 from offboard.cli.demo import free_udp_port
 
-from .common import RESULTS_DIR, parser, summarize, table, write_result
+from .common import RESULTS_DIR, cpu_steal, parser, steal_percent, summarize, table, write_result
 from .vehicle import BenchVehicle, match_by_stamp, match_by_tag, match_latest_before, states_in_window
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE_CONFIG = ROOT / "configs" / "x500.toml"
-CONTENDERS = ("floor", "offboard", "offboard-busy", "offboard-mavsdk", "mavsdk-echo")
+CONTENDERS = ("floor", "lean-busy", "offboard", "offboard-busy", "offboard-mavsdk", "mavsdk-echo")
+ECHOES = ("floor", "lean-busy")          # answer every state from the start: no arming, no OFFBOARD
 BUSY_POLL_US: float | None = None         # offboard-busy's --busy-poll-us; None: one period (always)
 RATES_HZ = (100.0, 250.0, 500.0, 1000.0)
 START_TIMEOUT_S = 40.0
@@ -73,6 +81,8 @@ def contender_argv(name: str, port: int, rate_hz: float, config: Path, log_dir: 
     py = sys.executable
     if name == "floor":
         return [py, "-m", "bench.echo_floor", str(port)]
+    if name == "lean-busy":
+        return [py, "-m", "bench.echo_lean", str(port), f"{busy_poll_us if busy_poll_us is not None else 1e6 / rate_hz:g}"]
     if name == "mavsdk-echo":
         return [py, "-m", "bench.mavsdk_echo", str(port)]
     argv = [py, "-m", "offboard", "run", "--config", str(config), "--connect", f"udpin:127.0.0.1:{port}",
@@ -86,11 +96,11 @@ def contender_argv(name: str, port: int, rate_hz: float, config: Path, log_dir: 
 
 
 def engaged_only(name: str) -> bool:
-    return name != "floor"
+    return name not in ECHOES
 
 
 def matcher(name: str):
-    if name in ("floor", "offboard", "offboard-busy"):
+    if name in ("floor", "lean-busy", "offboard", "offboard-busy"):
         return match_by_stamp
     return match_by_tag if name == "mavsdk-echo" else match_latest_before
 
@@ -105,7 +115,7 @@ def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workd
     with open(err_path, "w") as err:
         proc = subprocess.Popen(contender_argv(name, port, rate_hz, config, log_dir, busy_poll_us), cwd=ROOT,
                                 stdout=subprocess.DEVNULL, stderr=err)
-    veh = BenchVehicle(port, rate_hz, stream_after_peer=name != "floor")
+    veh = BenchVehicle(port, rate_hz, stream_after_peer=name not in ECHOES)
     t_start = time.perf_counter_ns()
     window: dict[str, int] = {}
 
@@ -120,6 +130,7 @@ def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workd
             return False
         return now_ns >= window["to"]
 
+    steal0 = cpu_steal()
     try:
         veh.run(until)
     finally:
@@ -137,9 +148,9 @@ def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workd
            "unanswered": max(0, n_states - len(lat)),
            ("resends" if matcher(name) is match_latest_before else "unmatched"): other,
            "vehicle_late_ticks": rec.late_ticks, "latency_us": summarize(lat), "_samples": lat,
-           "time_source": rec.time_source,
+           "time_source": rec.time_source, "host_steal_percent": steal_percent(steal0, cpu_steal()),
            "vehicle_wake_us": summarize((u - k) / 1e3 for u, k in zip(rec.sp_user_t_ns, rec.sp_t_ns))}
-    if name in ("offboard", "offboard-busy", "mavsdk-echo"):
+    if name in ("lean-busy", "offboard", "offboard-busy", "mavsdk-echo"):
         # The echo match and the latest-state match must agree when the echo is right.
         alt, _ = match_latest_before(rec, window["from"], True)
         out["latest_before_p50_us"] = float(np.median(alt)) if alt else None
@@ -156,6 +167,8 @@ def pooled(runs: list[dict]) -> dict:
             "latency_us": s, "run_p50_us": {"min": min(p50s), "max": max(p50s), "median": float(np.median(p50s))},
             "run_p99_us": {"min": min(p99s), "max": max(p99s), "median": float(np.median(p99s))},
             "answered_fraction": sum(r["answered"] for r in runs) / max(1, sum(r["states"] for r in runs)),
+            "host_steal_percent_max": max((r["host_steal_percent"] for r in runs
+                                           if r["host_steal_percent"] is not None), default=None),
             "per_run": [{k: v for k, v in r.items() if k != "_samples"} for r in runs]}
 
 
@@ -193,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=float, default=1.0, help="seconds ignored after engaging (default 1)")
     p.add_argument("--contenders", nargs="+", choices=CONTENDERS, default=list(CONTENDERS))
     p.add_argument("--busy-poll-us", type=float, default=BUSY_POLL_US,
-                   help="offboard-busy's --busy-poll-us (default: one period, i.e. poll all the time)")
+                   help="offboard-busy's --busy-poll-us, and lean-busy's (default: one period, i.e. poll all the time)")
     p.add_argument("--plot", type=Path, default=None, help=f"PNG (default {RESULTS_DIR}/latency.png)")
     args = p.parse_args(argv)
     if args.smoke:
@@ -226,15 +239,16 @@ def main(argv: list[str] | None = None) -> int:
              "p50": r["latency_us"]["p50"], "p99": r["latency_us"]["p99"], "p99_9": r["latency_us"]["p99_9"],
              "max": r["latency_us"]["max"], "spread": f"{r['run_p50_us']['min']:.0f}-{r['run_p50_us']['max']:.0f}",
              "x50": r.get("mavsdk_echo_over_this_p50"), "x99": r.get("mavsdk_echo_over_this_p99"),
-             "ans": r["answered_fraction"]} for r in rows]
+             "ans": r["answered_fraction"], "steal": r["host_steal_percent_max"]} for r in rows]
     print(table(flat, [("rate", "Hz", "g"), ("contender", "contender", "s"), ("n", "n", "d"),
                        ("p50", "p50 µs", ".0f"), ("p99", "p99 µs", ".0f"), ("p99_9", "p99.9 µs", ".0f"),
                        ("max", "max µs", ".0f"), ("spread", "run p50 range", "s"),
                        ("x50", "MAVSDK/this p50", ".1f"), ("x99", "MAVSDK/this p99", ".1f"),
-                       ("ans", "answered", ".3f")]))
+                       ("ans", "answered", ".3f"), ("steal", "steal % (max)", ".1f")]))
     result = {"vehicle": "bench/vehicle.py (one thread, select; ATTITUDE_QUATERNION + LOCAL_POSITION_NED "
                          "per tick; t0 = after the sendto of LOCAL_POSITION_NED, t1 = recvfrom of the setpoint)",
-              "matching": {"floor": "time_boot_ms echo", "offboard": "time_boot_ms echo",
+              "matching": {"floor": "time_boot_ms echo", "lean-busy": "time_boot_ms echo",
+                           "offboard": "time_boot_ms echo",
                            "offboard-mavsdk": "latest state sent before the setpoint (optimistic: a setpoint "
                                               "later than one period is credited to a newer state)",
                            "mavsdk-echo": "state tag carried in the altitude and echoed in the thrust"},

@@ -36,11 +36,12 @@ def test_loop_latency_smoke(tmp_path):
     doc = smoke("loop_latency", tmp_path, "--plot", str(png))
     assert doc["smoke"] is True
     got = {r["contender"] for r in doc["rows"]}
-    assert got == {"floor", "offboard", "offboard-busy", "offboard-mavsdk", "mavsdk-echo"}
+    assert got == {"floor", "lean-busy", "offboard", "offboard-busy", "offboard-mavsdk", "mavsdk-echo"}
     for r in doc["rows"]:
         run = r["per_run"][0]
         assert run["time_source"] in ("kernel", "recvmsg")
         assert run["vehicle_wake_us"]["n"] > 0
+        assert run["host_steal_percent"] is None or 0.0 <= run["host_steal_percent"] <= 100.0
         lat = r["latency_us"]
         assert lat["n"] > 0, r
         assert 0 < lat["min"] <= lat["p50"] <= lat["p99"] <= lat["p99_9"] <= lat["max"]

@@ -266,3 +266,48 @@ def test_odometry_alone_gives_the_state_with_body_velocity_turned_to_ned():
     finally:
         link.close()
         vehicle.close()
+
+
+def test_a_busy_poll_reads_only_what_waits():
+    """The loop's poll asks the socket first (poll(2)): nothing waiting, no read; a state's two
+    datagrams, two reads and no third that fails; a truncated frame is counted and dropped."""
+    import socket
+    from pymavlink.dialects.v20 import common as mavlink
+    port = free_udp_port()
+    link = open_link("pymavlink", f"udpin:127.0.0.1:{port}", busy_poll_s=0.001)
+    veh = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    veh.bind(("127.0.0.1", 0))
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    to = ("127.0.0.1", port)
+
+    def send_state(ms):
+        veh.sendto(mavlink.MAVLink_attitude_quaternion_message(ms, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3).pack(mav), to)
+        veh.sendto(mavlink.MAVLink_local_position_ned_message(ms, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0).pack(mav), to)
+
+    try:
+        tr = link.transport
+        tr.open()
+        veh.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(mav), to)
+        tr.wait_heartbeat(5.0)
+        assert tr.can_pump
+        tr.poll()
+        time.sleep(0.05)          # the receive thread now stands aside (PUMP_HOLD_S) while we poll
+        reads = []
+        recv = tr._conn.recv
+        tr._conn.recv = lambda *a: reads.append(1) or recv(*a)
+        assert tr.poll() == 0 and reads == []
+        send_state(100)
+        assert tr.poll() == 2 and len(reads) == 2
+        s = link.latest()
+        assert s is not None and s.vehicle_time_s == pytest.approx(0.1)
+        np.testing.assert_allclose(s.state.position_ned_m, [1.0, 2.0, -3.0])
+        bad = tr.counters.rx_bad
+        veh.sendto(b"\xfd\x30\x00\x00\x07\x01\x01\x20\x00\x00", to)       # a header claiming 48 bytes
+        send_state(101)
+        for _ in range(5):
+            tr.poll()
+        assert tr.counters.rx_bad > bad
+        assert link.latest().vehicle_time_s == pytest.approx(0.101)
+    finally:
+        link.close()
+        veh.close()

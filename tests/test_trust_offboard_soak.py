@@ -102,17 +102,19 @@ def _proc_figures(pid: int) -> tuple[int, int]:
 
 
 def _faults(relay: FaultRelay, stop: threading.Event, counts: dict) -> None:
-    """Every 2 s of wall time: a 0.15 s cut, or a second of 5 % loss each way."""
+    """Every 0.4 s of wall time: a 0.1 s cut, or 0.2 s of 5 % loss each way. Wall time, short:
+    lockstep flies as fast as the loop goes (24 s of flight in about 2.5 s here), and every
+    flight must meet both kinds."""
     k = 0
-    while not stop.wait(2.0):
+    while not stop.wait(0.4):
         k += 1
         if k % 2:
-            relay.cut(0.15)
+            relay.cut(0.1)
             counts["cuts"] += 1
         else:
             relay.to_client = relay.to_vehicle = Faults(loss=0.05)
             counts["loss_windows"] += 1
-            if stop.wait(1.0):
+            if stop.wait(0.2):
                 return
             relay.to_client = relay.to_vehicle = Faults()
 
@@ -144,7 +146,7 @@ def test_soak_lockstep_figure8_laps_with_periodic_faults(tmp_path):
                 samples.append((time.monotonic() - t0, *_proc_figures(proc.pid)))
             except (FileNotFoundError, ProcessLookupError, StopIteration):
                 break
-            time.sleep(0.5)
+            time.sleep(0.25)      # lockstep is quick: enough samples in a few seconds
         stop.set()
         out, err = proc.communicate(timeout=60)
     finally:

@@ -52,9 +52,10 @@ class StateAssembler:
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._waiters = 0
-        self._quat: np.ndarray | None = None
+        # Plain float tuples (a snapshot makes the arrays).
+        self._quat: tuple[float, float, float, float] | None = None
         self._rates = (0.0, 0.0, 0.0)
-        self._pos: np.ndarray | None = None
+        self._pos: tuple[float, float, float] | None = None
         self._vel = (0.0, 0.0, 0.0)
         self._att_t = self._pos_t = -math.inf
         self._att_vt = self._pos_vt = 0.0
@@ -144,11 +145,11 @@ class StateAssembler:
         if self._quat is None or self._pos is None:
             return None
         now = self._clock()
-        state = VehicleState(
-            time_s=max(self._att_t, self._pos_t), position_ned_m=np.array(self._pos),
-            velocity_ned_m_s=np.array(self._vel), attitude_quat=np.array(self._quat),
-            rates_frd_rad_s=np.array(self._rates), attitude_age_s=now - self._att_t,
-            position_age_s=now - self._pos_t)
+        # One array for the four vectors (one numpy call instead of four; each snapshot its own).
+        v = np.array(self._pos + self._vel + self._quat + self._rates)
+        state = VehicleState(time_s=max(self._att_t, self._pos_t), position_ned_m=v[0:3],
+                             velocity_ned_m_s=v[3:6], attitude_quat=v[6:10], rates_frd_rad_s=v[10:13],
+                             attitude_age_s=now - self._att_t, position_age_s=now - self._pos_t)
         return StateSample(state, max(self._att_vt, self._pos_vt), (self._att_n, self._pos_n))
 
     def is_fresh(self, mark: tuple[int, int] | None) -> bool:

@@ -42,7 +42,7 @@ class PymavlinkLink:
         self.commander = Commander(self.transport)
         self.transport.handlers.append(self._on_message)
         # The two state messages skip pymavlink's generic parser (offboard.link.fastpath).
-        self.transport.fast_handlers = {31: self._on_attitude_quaternion, 32: self._on_local_position}
+        self.transport.set_fast_handlers({31: self._on_attitude_quaternion, 32: self._on_local_position})
 
     @property
     def counters(self) -> LinkCounters:
@@ -129,7 +129,7 @@ class PymavlinkLink:
         if tr.signing:
             tr.send(encode_setpoint(sp, ts, tc, time_boot_ms))
         else:
-            tr.send_built(lambda seq, sysid, compid: setpoint_frame(sp, ts, tc, time_boot_ms, seq, sysid, compid))
+            tr.send_built(setpoint_frame, sp, ts, tc, time_boot_ms)
         tr.counters.setpoints_sent += 1
 
     def stop_setpoints(self) -> None:

@@ -28,11 +28,9 @@ from .px4 import (MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER,  # noqa: 
 
 # HEARTBEAT types that are not a vehicle: GCS, onboard controller, gimbal, ADSB, camera...
 NOT_A_VEHICLE_TYPES = frozenset({6, 18, 26, 27, 30, 31})
-# The hot messages offboard.link.fastpath decodes without pymavlink, and their counter keys.
-FAST_DECODERS = {fastpath.MSG_ID_ATTITUDE_QUATERNION: fastpath.decode_attitude_quaternion,
-                 fastpath.MSG_ID_LOCAL_POSITION_NED: fastpath.decode_local_position_ned}
-FAST_KEYS = {fastpath.MSG_ID_ATTITUDE_QUATERNION: "rx.ATTITUDE_QUATERNION",
-             fastpath.MSG_ID_LOCAL_POSITION_NED: "rx.LOCAL_POSITION_NED"}
+# The hot messages offboard.link.fastpath decodes without pymavlink: msg id -> (decoder, counter key).
+FAST_DECODERS = {fastpath.MSG_ID_ATTITUDE_QUATERNION: (fastpath.decode_attitude_quaternion, "rx.ATTITUDE_QUATERNION"),
+                 fastpath.MSG_ID_LOCAL_POSITION_NED: (fastpath.decode_local_position_ned, "rx.LOCAL_POSITION_NED")}
 _FAST_DONE = object()
 # While a caller pumps the socket itself (Transport.pump, from the loop's wait_fresh), the receive
 # thread stands aside until this long after the last pump (s).
@@ -57,9 +55,10 @@ class Transport:
         self.baud = baud
         self.counters = LinkCounters()
         self.handlers: list = []
-        # msg id -> handler(decoded tuple) for the hot messages (see _recv_fast); a backend that
-        # needs pymavlink message objects for them (MAVSDK: the raw bytes) registers none.
-        self.fast_handlers: dict = {}
+        # msg id -> (decoder, counter key, handler(decoded tuple)) for the hot messages (see
+        # set_fast_handlers, _recv_fast); a backend that needs pymavlink message objects for them
+        # (MAVSDK: the raw bytes) registers none.
+        self._fast: dict[int, tuple] = {}
         self._rx_gate = threading.Lock()      # held by whoever is reading and dispatching frames
         self._pump_until = 0.0
         self._conn = None
@@ -82,6 +81,9 @@ class Transport:
         self._signed = False             # signing is on (fixed at open)
         self._rx_pending: list[tuple[bytes, float]] = []   # hot frames not yet logged (see _log_pending_rx)
         self._rx_pending_lock = threading.Lock()
+        # The socket's readiness, asked without reading (see _queued); used by the pumping thread
+        # only (a poll object refuses concurrent calls).
+        self._poller: select.poll | None = None
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -103,6 +105,9 @@ class Transport:
             self._signed = True
         if DatagramFramer.applies_to(self._conn):
             self._framer = DatagramFramer(self._conn, self._on_truncated, self._on_foreign, self.counters)
+            if hasattr(select, "poll"):
+                self._poller = select.poll()
+                self._poller.register(self._conn.port.fileno(), select.POLLIN)
         for target, name in ((self._rx_loop, "mavlink-rx"), (self._hb_loop, "mavlink-hb")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -140,15 +145,15 @@ class Transport:
     def signing(self) -> bool:
         return self._signed
 
-    def send_built(self, build: Callable[[int, int, int], tuple[str, bytes]]) -> None:
-        """Send the unsigned frame ``build(seq, source_system, source_component)`` returns as
-        (message name, bytes), with the next sequence number; log it, count it. The loop's lean
-        path (no pymavlink message object); a signed link must use :meth:`send`."""
+    def send_built(self, build: Callable[..., tuple[str, bytes]], *args) -> None:
+        """Send the unsigned frame ``build(*args, seq, source_system, source_component)`` returns
+        as (message name, bytes), with the next sequence number; log it, count it. The loop's
+        lean path (no pymavlink message object); a signed link must use :meth:`send`."""
         if self._conn is None:
             raise LinkError("link not open")
         with self._send_lock:
             mav = self._conn.mav
-            msg_type, buf = build(mav.seq, mav.srcSystem, mav.srcComponent)
+            msg_type, buf = build(*args, mav.seq, mav.srcSystem, mav.srcComponent)
             mav.seq = (mav.seq + 1) % 256
             self._write(buf)
         self._count_tx(msg_type, buf)
@@ -214,11 +219,16 @@ class Transport:
 
     # --- receiving -----------------------------------------------------------------------
 
+    def set_fast_handlers(self, handlers: dict[int, Callable]) -> None:
+        """Take the hot messages (ids of :data:`FAST_DECODERS`) from the vehicle through the lean
+        decoder: ``handlers[msg_id](decoded tuple)`` instead of the pymavlink handlers."""
+        self._fast = {i: (*FAST_DECODERS[i], h) for i, h in handlers.items()}
+
     @property
     def can_pump(self) -> bool:
         """Whether a caller may read the socket itself (:meth:`pump`): a UDP connection whose hot
         messages take the lean decoder."""
-        return self._conn is not None and bool(self.fast_handlers) and isinstance(self._conn, mavutil.mavudp)
+        return self._conn is not None and bool(self._fast) and isinstance(self._conn, mavutil.mavudp)
 
     def pump(self, timeout_s: float) -> int:
         """Wait up to ``timeout_s`` for frames and dispatch them in the calling thread; returns
@@ -232,16 +242,27 @@ class Transport:
             select.select((self._conn.port,), (), (), max(0.0, timeout_s))
         except (OSError, ValueError):
             return 0
-        return self._drain(self._conn)
+        return self._drain(self._conn, probe=True)
 
     def poll(self) -> int:
         """Dispatch, in the calling thread, every frame that can be read now, without waiting;
         returns how many (see :meth:`pump`; a busy-polling loop calls this over and over)."""
         self._pump_until = time.monotonic() + PUMP_HOLD_S
-        return self._drain(self._conn)
+        if not self._queued():
+            return 0
+        return self._drain(self._conn, probe=True)
 
-    def _drain(self, conn) -> int:
-        """Dispatch every frame that can be read now; how many."""
+    def _queued(self) -> bool:
+        """Whether a read could return something: a datagram waits in the socket, or the parser
+        holds bytes of one already read. One poll(2), a third of a failing recvfrom's cost (no
+        exception), so a busy poll stays light and the read that takes a state's last datagram
+        is not followed by one that fails. True when it cannot tell (no poll(2), not UDP)."""
+        poller = self._poller
+        return poller is None or bool(self._conn.mav.buf_len()) or bool(poller.poll(0))
+
+    def _drain(self, conn, probe: bool = False) -> int:
+        """Dispatch every frame that can be read now; how many. With ``probe`` (the pumping
+        thread), a hot frame is followed by :meth:`_queued` instead of a read that may fail."""
         fast = self.can_pump
         n = 0
         with self._rx_gate:
@@ -254,7 +275,10 @@ class Transport:
                 if msg is None:
                     return n
                 n += 1
-                if msg is not _FAST_DONE:
+                if msg is _FAST_DONE:
+                    if probe and not self._queued():
+                        return n
+                else:
                     self._dispatch(msg)
 
     def _rx_loop(self) -> None:
@@ -320,24 +344,24 @@ class Transport:
         return msg
 
     def _fast_frame(self, conn, data: bytes) -> bool:
-        msg_id = fastpath.frame_msg_id(data)
-        handler = self.fast_handlers.get(msg_id)
-        if handler is None or data[5] != self.target_system or data[6] != self.target_component or self._signed:
+        entry = self._fast.get(fastpath.frame_msg_id(data))
+        if entry is None or data[5] != self.target_system or data[6] != self.target_component or self._signed:
             return False       # not a hot message from our vehicle, or signing is on: pymavlink's
-        decoded = FAST_DECODERS[msg_id](data)
+        decoder, key, handler = entry
+        decoded = decoder(data)
         if decoded is None:
             return False
+        t_wall = time.time()
         c = self.counters
         c.rx_messages += 1
+        by_type = c.by_type
+        by_type[key] = by_type.get(key, 0) + 1
         if self._framer is not None:
             self._framer.vehicle_seen()       # as for any frame from the vehicle
-        t_wall = time.time()
         try:
             handler(decoded)
         except (ValueError, TypeError, IndexError):
             c.rx_rejected += 1
-        key = FAST_KEYS[msg_id]
-        c.by_type[key] = c.by_type.get(key, 0) + 1
         if self.on_frame is not None:
             with self._rx_pending_lock:
                 self._rx_pending.append((data, t_wall))
