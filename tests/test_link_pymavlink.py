@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import socket
 import threading
 import time
 
@@ -15,6 +16,7 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from offboard.link import NoHeartbeatError, normalize_url, open_link  # noqa: E402
 from offboard.link.encode import NotFiniteSetpoint, TYPE_MASK_ATTITUDE, TYPE_MASK_RATES  # noqa: E402
@@ -271,8 +273,6 @@ def test_odometry_alone_gives_the_state_with_body_velocity_turned_to_ned():
 def test_a_busy_poll_reads_only_what_waits():
     """The loop's poll asks the socket first (poll(2)): nothing waiting, no read; a state's two
     datagrams, two reads and no third that fails; a truncated frame is counted and dropped."""
-    import socket
-    from pymavlink.dialects.v20 import common as mavlink
     port = free_udp_port()
     link = open_link("pymavlink", f"udpin:127.0.0.1:{port}", busy_poll_s=0.001)
     veh = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
