@@ -61,18 +61,24 @@ def table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]
     return "\n".join(lines)
 
 
-def cpu_steal() -> tuple[int, int] | None:
-    """(steal, total) jiffies of all cores from /proc/stat (Linux; None elsewhere). Steal is
-    time the hypervisor ran something else while this VM's vCPU wanted to run: the noise a
-    shared VM adds to every timing, measured."""
+def proc_stat_cpus() -> dict[str, list[int]]:
+    """The ``cpu`` lines of /proc/stat: name ("cpu" for all cores, "cpu0"...) -> jiffies (user,
+    nice, system, idle, iowait, irq, softirq, steal, ...); empty where there is no /proc/stat."""
     try:
-        for line in Path("/proc/stat").read_text().splitlines():
-            if line.startswith("cpu "):
-                v = [int(x) for x in line.split()[1:]]
-                return (v[7] if len(v) > 7 else 0), sum(v[:8])
-    except (OSError, ValueError):
-        pass
-    return None
+        lines = Path("/proc/stat").read_text().splitlines()
+    except OSError:
+        return {}
+    return {f[0]: [int(x) for x in f[1:]] for f in (line.split() for line in lines) if f and f[0].startswith("cpu")}
+
+
+def cpu_steal() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all cores (Linux; None elsewhere). Steal is time the hypervisor
+    ran something else while this VM's vCPU wanted to run: the noise a shared VM adds to every
+    timing, measured."""
+    v = proc_stat_cpus().get("cpu")
+    if not v:
+        return None
+    return (v[7] if len(v) > 7 else 0), sum(v[:8])
 
 
 def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:

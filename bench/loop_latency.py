@@ -76,13 +76,18 @@ def bench_config(directory: Path) -> Path:
     return path
 
 
+def busy_poll_arg(busy_poll_us: float | None, rate_hz: float) -> str:
+    """The busy-poll window (µs) of the busy contenders: as given, or one period (poll always)."""
+    return f"{busy_poll_us if busy_poll_us is not None else 1e6 / rate_hz:g}"
+
+
 def contender_argv(name: str, port: int, rate_hz: float, config: Path, log_dir: Path,
                    busy_poll_us: float | None = BUSY_POLL_US) -> list[str]:
     py = sys.executable
     if name == "floor":
         return [py, "-m", "bench.echo_floor", str(port)]
     if name == "lean-busy":
-        return [py, "-m", "bench.echo_lean", str(port), f"{busy_poll_us if busy_poll_us is not None else 1e6 / rate_hz:g}"]
+        return [py, "-m", "bench.echo_lean", str(port), busy_poll_arg(busy_poll_us, rate_hz)]
     if name == "mavsdk-echo":
         return [py, "-m", "bench.mavsdk_echo", str(port)]
     argv = [py, "-m", "offboard", "run", "--config", str(config), "--connect", f"udpin:127.0.0.1:{port}",
@@ -91,7 +96,7 @@ def contender_argv(name: str, port: int, rate_hz: float, config: Path, log_dir: 
     if name == "offboard-mavsdk":
         argv += ["--link", "mavsdk"]
     if name == "offboard-busy":
-        argv += ["--busy-poll-us", f"{busy_poll_us if busy_poll_us is not None else 1e6 / rate_hz:g}"]
+        argv += ["--busy-poll-us", busy_poll_arg(busy_poll_us, rate_hz)]
     return argv
 
 

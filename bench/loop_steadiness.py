@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import parser, summarize, table, write_result
+from .common import parser, proc_stat_cpus, summarize, table, write_result
 from .loop_latency import ROOT, bench_config, contender_argv, free_udp_port
 from .vehicle import BenchVehicle
 
@@ -37,9 +37,8 @@ SHUTDOWN_TIMEOUT_S = 30.0
 def cpu_times() -> list[tuple[int, int]]:
     """(busy, total) jiffies per core from /proc/stat."""
     out = []
-    for line in Path("/proc/stat").read_text().splitlines():
-        if line.startswith("cpu") and line[3:4].isdigit():
-            v = [int(x) for x in line.split()[1:]]
+    for name, v in proc_stat_cpus().items():
+        if name[3:].isdigit():
             idle = v[3] + (v[4] if len(v) > 4 else 0)
             out.append((sum(v) - idle, sum(v)))
     return out

@@ -290,8 +290,10 @@ def test_a_busy_poll_reads_only_what_waits():
         veh.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(mav), to)
         tr.wait_heartbeat(5.0)
         assert tr.can_pump
-        tr.poll()
-        time.sleep(0.05)          # the receive thread now stands aside (PUMP_HOLD_S) while we poll
+        # Only the pumping thread reads, as while the receive thread stands aside (PUMP_HOLD_S).
+        tr._stop.set()
+        for t in tr._threads:
+            t.join(2.0)
         reads = []
         recv = tr._conn.recv
         tr._conn.recv = lambda *a: reads.append(1) or recv(*a)

@@ -146,7 +146,10 @@ def test_soak_lockstep_figure8_laps_with_periodic_faults(tmp_path):
                 samples.append((time.monotonic() - t0, *_proc_figures(proc.pid)))
             except (FileNotFoundError, ProcessLookupError, StopIteration):
                 break
-            time.sleep(0.25)      # lockstep is quick: enough samples in a few seconds
+            try:
+                proc.wait(timeout=0.25)      # a sample each 0.25 s until it exits: lockstep is quick
+            except subprocess.TimeoutExpired:
+                pass
         stop.set()
         out, err = proc.communicate(timeout=60)
     finally:
