@@ -1,0 +1,195 @@
+"""A real flight stack in software-in-the-loop, started and stopped from Python.
+
+`SitlInstance` runs one instance of a flight stack's SITL start command (PX4's `run-sih`, or a
+command with the same flags: ``-i INSTANCE -w WORKDIR -p NAME=VALUE``) in a fresh working folder,
+waits until it is ready, says where the controller connects, and stops it by PID. Tests, the
+benchmarks and users' own scripts all start PX4 through here.
+
+Which command: the environment variable ``OFFBOARD_PX4_SITL`` (PX4). ``.ci/run`` sets it to the
+project's shared PX4 build; a user points it at their own (any script taking those flags).
+
+Instance numbers are claimed with a lock file (``/tmp/offboard-sitl-<stack>-<N>.lock``) held for
+the instance's life, so tests on several pytest-xdist workers each get their own ports.
+"""
+from __future__ import annotations
+
+import fcntl
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+
+class SitlUnavailable(RuntimeError):
+    """No SITL command is configured (the environment variable is unset or names nothing)."""
+
+
+@dataclass(frozen=True)
+class StackLayout:
+    """Where one flight stack's SITL puts instance ``i`` (ports as its own start scripts do)."""
+    name: str                    # "px4"
+    env_var: str                 # the environment variable naming the start command
+    api_port_base: int           # the vehicle sends its offboard/API link to 127.0.0.1:(base + i)
+    bound_port_bases: tuple[int, ...]   # ports the vehicle itself binds for instance i
+    ready_text: str              # printed once the vehicle can be armed
+    ready_timeout_s: float
+
+    def api_port(self, instance: int) -> int:
+        return self.api_port_base + instance
+
+
+PX4 = StackLayout(name="px4", env_var="OFFBOARD_PX4_SITL", api_port_base=14540,
+                  bound_port_bases=(14580, 18570), ready_text="Ready for takeoff!", ready_timeout_s=60.0)
+
+#: Instances tests may claim: 0 is left to a developer's own manual run.
+TEST_INSTANCES = range(1, 24)
+
+
+def sitl_command(layout: StackLayout = PX4) -> list[str]:
+    """The start command from ``layout.env_var``; raises `SitlUnavailable` naming the variable."""
+    raw = os.environ.get(layout.env_var, "").strip()
+    if not raw:
+        raise SitlUnavailable(f"{layout.env_var} is not set (a command taking -i/-w/-p, e.g. PX4's run-sih)")
+    argv = shlex.split(raw)
+    exe = Path(argv[0])
+    if not (exe.exists() or any((Path(d) / argv[0]).exists() for d in os.environ.get("PATH", "").split(os.pathsep))):
+        raise SitlUnavailable(f"{layout.env_var}={raw!r}: {argv[0]} does not exist")
+    return argv
+
+
+def _udp_port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+    return True
+
+
+def _claim_instance(layout: StackLayout, candidates) -> tuple[int, object]:
+    """A free instance number and its held lock file (released when the file is closed)."""
+    for i in candidates:
+        f = open(f"/tmp/offboard-sitl-{layout.name}-{i}.lock", "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            continue
+        ports = (layout.api_port(i),) + tuple(b + i for b in layout.bound_port_bases)
+        if all(_udp_port_free(p) for p in ports):
+            return i, f
+        f.close()                # someone outside our locks uses it (a developer's own PX4)
+    raise RuntimeError(f"no free {layout.name} SITL instance in {candidates.start}..{candidates.stop - 1}")
+
+
+class SitlInstance:
+    """One running SITL vehicle: ``connection`` (for offboard), ``workdir``, ``log_path``,
+    ``ulogs()``; ``stop()`` sends SIGTERM to its PID (SIGKILL after ``stop_timeout_s``).
+
+    Use as a context manager, or call ``start()`` / ``stop()``."""
+
+    def __init__(self, layout: StackLayout = PX4, instance: int | None = None, workdir: str | Path | None = None,
+                 params: dict[str, float | int | str] | None = None, command: list[str] | None = None):
+        self.layout = layout
+        self.command = command if command is not None else sitl_command(layout)
+        self.params = dict(params or {})
+        self._want_instance = instance
+        self._workdir_arg = workdir
+        self.instance: int | None = None
+        self.workdir: Path | None = None
+        self.proc: subprocess.Popen | None = None
+        self._lock = None
+        self._log = None
+
+    # -- where things are ---------------------------------------------------------------------
+    @property
+    def api_port(self) -> int:
+        return self.layout.api_port(self.instance)
+
+    @property
+    def connection(self) -> str:
+        """pymavlink connection string for the companion side of the offboard/API link."""
+        return f"udpin:0.0.0.0:{self.api_port}"
+
+    @property
+    def system_id(self) -> int:
+        return self.instance + 1
+
+    @property
+    def log_path(self) -> Path:
+        return self.workdir / "sitl.log"
+
+    def output(self) -> str:
+        """Everything the flight stack printed so far."""
+        try:
+            return self.log_path.read_text(errors="replace")
+        except FileNotFoundError:
+            return ""
+
+    def ulogs(self) -> list[Path]:
+        """PX4's flight logs (.ulg) in this instance's folder, oldest first."""
+        return sorted((self.workdir / "rootfs" / "log").glob("**/*.ulg"), key=lambda p: p.stat().st_mtime)
+
+    # -- life -----------------------------------------------------------------------------------
+    def start(self) -> "SitlInstance":
+        candidates = range(self._want_instance, self._want_instance + 1) if self._want_instance is not None \
+            else TEST_INSTANCES
+        self.instance, self._lock = _claim_instance(self.layout, candidates)
+        self.workdir = Path(self._workdir_arg) if self._workdir_arg else \
+            Path(tempfile.mkdtemp(prefix=f"{self.layout.name}-sitl-{self.instance}-"))
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        argv = self.command + ["-i", str(self.instance), "-w", str(self.workdir)]
+        for k, v in self.params.items():
+            argv += ["-p", f"{k}={v}"]
+        self._log = open(self.log_path, "wb")
+        # Its own session: a Ctrl-C at the terminal is ours to handle; we stop it by PID.
+        self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        return self
+
+    def wait_ready(self, timeout_s: float | None = None) -> None:
+        """Block until the flight stack prints that it can arm; RuntimeError with its output's tail
+        if it exits or takes longer than ``timeout_s`` (default: the layout's)."""
+        deadline = time.monotonic() + (timeout_s if timeout_s is not None else self.layout.ready_timeout_s)
+        while time.monotonic() < deadline:
+            if self.layout.ready_text in self.output():
+                return
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"{self.layout.name} SITL exited {self.proc.returncode} before it was ready:\n"
+                                   + self.output()[-2000:])
+            time.sleep(0.1)
+        raise RuntimeError(f"{self.layout.name} SITL not ready after {timeout_s} s:\n" + self.output()[-2000:])
+
+    def stop(self, stop_timeout_s: float = 10.0) -> int | None:
+        """SIGTERM to the PID, then SIGKILL; returns its exit status. Idempotent."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5.0)
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+        return self.proc.returncode if self.proc is not None else None
+
+    def __enter__(self) -> "SitlInstance":
+        self.start()
+        try:
+            self.wait_ready()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
