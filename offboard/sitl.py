@@ -43,11 +43,15 @@ class StackLayout:
         return self.api_port_base + instance
 
 
+# PX4's px4-rc.mavlink: offboard link 14580+i -> 14540+i, ground station 18570+i -> 14550, payload
+# 14280+i, gimbal 13030+i, SIH display 19450+i. Above instance 9 every offboard link sends to 14549,
+# so one machine has ten distinct offboard ports: instances 0..9.
 PX4 = StackLayout(name="px4", env_var="OFFBOARD_PX4_SITL", api_port_base=14540,
-                  bound_port_bases=(14580, 18570), ready_text="Ready for takeoff!", ready_timeout_s=60.0)
+                  bound_port_bases=(14580, 18570, 14280, 13030, 19450), ready_text="Ready for takeoff!",
+                  ready_timeout_s=60.0)
 
-#: Instances tests may claim: 0 is left to a developer's own manual run.
-TEST_INSTANCES = range(1, 24)
+#: Instances tests and scripts claim by default (0 is left to a developer's own manual run).
+TEST_INSTANCES = range(1, 10)
 
 
 def sitl_command(layout: StackLayout = PX4) -> list[str]:
@@ -193,3 +197,28 @@ class SitlInstance:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m offboard.sitl [-p NAME=VALUE]...``: start one PX4 SITL on a free instance, print
+    its connection string and folder, run until Ctrl-C."""
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m offboard.sitl", description=main.__doc__)
+    ap.add_argument("-p", action="append", default=[], metavar="NAME=VALUE", help="PX4 parameter at boot")
+    ap.add_argument("-i", type=int, default=None, help="instance number (default: a free one of 1..9)")
+    a = ap.parse_args(argv)
+    params = dict(kv.split("=", 1) for kv in a.p)
+    try:
+        with SitlInstance(PX4, instance=a.i, params=params) as sitl:
+            print(f"px4 instance {sitl.instance} ready: --connect {sitl.connection}  folder {sitl.workdir}", flush=True)
+            sitl.proc.wait()
+    except SitlUnavailable as e:
+        print(f"offboard.sitl: error: {e}")
+        return 2
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
