@@ -71,6 +71,7 @@ class LinkCounters:
     rx_messages: int = 0
     rx_bad: int = 0                  # garbage or undecodable frames, dropped
     rx_rejected: int = 0             # decodable but NaN/inf fields, dropped
+    unknown: int = 0                 # good frames of a message id our dialect does not know (not a refusal)
     tx_messages: int = 0
     setpoints_sent: int = 0
     heartbeats_sent: int = 0

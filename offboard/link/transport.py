@@ -17,7 +17,7 @@ os.environ.setdefault("MAVLINK20", "1")   # our frames are MAVLink 2 from the fi
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from . import fastpath  # noqa: E402
+from . import dialect, fastpath  # noqa: E402
 from . import CommandResult, FrameSink, LinkCounters, LinkError, NoHeartbeatError, VehicleStatus, normalize_url  # noqa: E402
 from ..signing import enable_signing  # noqa: E402
 from .datagram import DatagramFramer  # noqa: E402
@@ -91,7 +91,7 @@ class Transport:
         try:
             self._conn = mavutil.mavlink_connection(
                 self.url, baud=self.baud, source_system=self.source_system,
-                source_component=self.source_component, dialect="common", autoreconnect=True)
+                source_component=self.source_component, dialect=dialect.NAME, autoreconnect=True)
         except Exception as e:  # pymavlink raises many kinds for a bad URL or a busy port
             raise LinkError(f"cannot open {self.url!r}: {e}. Use a pymavlink connection string "
                             "such as udpin:0.0.0.0:14540, udpout:127.0.0.1:14580, "
@@ -299,6 +299,15 @@ class Transport:
         if msg.get_type() == "BAD_DATA":
             self.counters.rx_bad += 1
             self.refusals.poke()
+            return
+        if isinstance(msg, dialect.mavlink.MAVLink_unknown):
+            # An id our dialect does not know: its header is not decoded (pymavlink's unknown
+            # message reads as system 0), so it says nothing about who sent it. Counted, logged,
+            # never taken for another sender.
+            self.counters.unknown += 1
+            key = f"rx.{msg.get_type()}"       # rx.UNKNOWN_<id>
+            self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
+            self._log_frame(msg.get_msgbuf())
             return
         self.counters.rx_messages += 1
         key = f"rx.{msg.get_type()}"
