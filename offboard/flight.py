@@ -43,16 +43,32 @@ from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat
 from .link import CommandResult, Link, LinkError, NoHeartbeatError
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
-from .link.px4 import ACK_TEMPORARILY_REJECTED, OFFBOARD
+from .link.px4 import ACK_TEMPORARILY_REJECTED, OFFBOARD, flight_sw_version, mode_refusal
 from .loop import GarbageOffPath, LoopStats, Pacer
 from .state import AttitudeSetpoint, Setpoint
 from .trajectory import Reference
 
-# Touchdown: below this height above the start point (m) and slower than this (m/s), for this
-# long on the vehicle's clock (s), the vehicle is on the ground.
+# Ground contact during the landing, for this long on the vehicle's clock (s): the vehicle's land
+# detector says landed (EXTENDED_SYS_STATE), or the estimate is below this height above the start
+# point (m) and slower than TOUCHDOWN_SPEED_M_S, or the descent stalled: the reference is more
+# than STALL_BELOW_M below the estimate and the vehicle moves slower than STALL_SPEED_M_S
+# vertically (the ground holds it up; an estimate may read tenths of a metre high on the ground).
 TOUCHDOWN_HEIGHT_M = 0.08
 TOUCHDOWN_SPEED_M_S = 0.3
 TOUCHDOWN_HOLD_S = 0.3
+STALL_BELOW_M = 0.15
+STALL_SPEED_M_S = 0.1
+# On the ground: idle (zero thrust, no rates, the attitude as it is) until the vehicle's land
+# detector agrees (EXTENDED_SYS_STATE landed_state ON_GROUND; a vehicle that does not report it:
+# IDLE_AFTER_TOUCHDOWN_S), then disarm, asked again every DISARM_RETRY_S while it says no, for
+# up to DISARM_TIMEOUT_S of wall time. Only --force-disarm overrides its refusal.
+DISARM_RETRY_S = 1.0
+DISARM_TIMEOUT_S = 12.0
+LAND_DETECT_TIMEOUT_S = 6.0
+CAPABILITY_TIMEOUT_S = 3.0     # s to wait for AUTOPILOT_VERSION
+# The loop runs on each state as it arrives when the vehicle streams slower than this share of
+# the asked rate (measured during prestream).
+STATE_RATE_SHORT = 0.9
 # The landing reference ends this far below the start point (m) so the descent does not stall
 # just above the ground.
 LAND_BELOW_GROUND_M = 0.05
@@ -121,6 +137,9 @@ class FlightResult:
     streams: list[str] = field(default_factory=list)
     in_envelope: bool = True
     attempts: list[dict] = field(default_factory=list)   # earlier flights of a --reconnect run
+    vehicle: dict = field(default_factory=dict)          # what it says about itself (AUTOPILOT_VERSION)
+    state_rate: dict = field(default_factory=dict)       # asked_hz, received_hz, loop ("timer" | "state")
+    touchdown: dict = field(default_factory=dict)        # how ground contact and disarm went
 
     @property
     def exit_code(self) -> int:
@@ -136,7 +155,8 @@ class FlightResult:
                 "track_max_position_error_m": num(self.track_max_m),
                 "max_tilt_deg": self.max_tilt_deg, "in_envelope": self.in_envelope,
                 "timing": self.timing, "counters": self.counters, "streams": self.streams,
-                "attempts": self.attempts}
+                "attempts": self.attempts, "vehicle": self.vehicle, "state_rate": self.state_rate,
+                "touchdown": self.touchdown}
 
 
 class _Stop(Exception):
@@ -219,8 +239,9 @@ class Flight:
     def __init__(self, link: Link, controller: Controller, fc: FlightConfig, trajectory: str,
                  rate_hz: float, sync_state: bool = False, log=None,
                  trajectory_options: dict | None = None, echo: Callable[[str], None] | None = None,
-                 connected: bool = False):
+                 connected: bool = False, force_disarm: bool = False):
         self.connected = connected
+        self.force_disarm = force_disarm
         self.link, self.controller, self.fc = link, controller, fc
         self.mode = controller.mode
         self.trajectory_spec = trajectory
@@ -302,6 +323,7 @@ class Flight:
             r.streams.append(line)
             if not s.result.ok:
                 self._say("warning", line + " (continuing with what the vehicle sends)")
+        self._check_mode_capability(st)
         first = link.wait_fresh(seen.mark if seen is not None else None, fc.connect_timeout_s)
         if first is None:
             raise _Stop(ExitReason.STALE_STATE,
@@ -319,6 +341,21 @@ class Flight:
         self._takeoff = traj_mod.takeoff(self._home.position_ned_m, fc.takeoff_altitude_m,
                                          fc.takeoff_speed_m_s, self._yaw0)
         self._loop(first)
+
+    def _check_mode_capability(self, st) -> None:
+        """Refuse, before arming, an output mode the vehicle says it does not take (its
+        AUTOPILOT_VERSION capabilities); a vehicle that does not answer is flown, with a warning."""
+        av = self.link.autopilot_version(CAPABILITY_TIMEOUT_S)
+        if av is None:
+            self._say("warning", f"the vehicle sent no AUTOPILOT_VERSION within {CAPABILITY_TIMEOUT_S:g} s: cannot "
+                      f"tell whether it takes --mode {self.mode}; flying it")
+            return
+        version = flight_sw_version(int(av.flight_sw_version))
+        self.result.vehicle = {"autopilot": st.autopilot, "capabilities": int(av.capabilities),
+                               "flight_sw_version": version}
+        why = mode_refusal(self.mode, int(av.capabilities), st.autopilot, version)
+        if why:
+            raise _Stop(ExitReason.REFUSED, f"refused before arming: {why}")
 
     # --- the loop ----------------------------------------------------------------------------------
 
@@ -364,14 +401,16 @@ class Flight:
 
     def _loop(self, first: StateSample) -> None:
         fc, link, ctl = self.fc, self.link, self.controller
-        pacer = None if self.sync_state else Pacer(self.rate_hz, spin_s=fc.busy_poll_us * 1e-6)
+        self._pacer = None if self.sync_state else Pacer(self.rate_hz, spin_s=fc.busy_poll_us * 1e-6)
         self._ground_pacer = Pacer(self.rate_hz)
+        self._rate_probe = [0, first.vehicle_time_s, first.vehicle_time_s]   # states, first and last time (s)
         mark = None
         last_tv = first.vehicle_time_s
         self._enter(Phase.PRESTREAM, first.vehicle_time_s)
         self._future: concurrent.futures.Future | None = None
         self._confirm_deadline = math.inf
         self._touch_t: float | None = None
+        self._ref: Reference | None = None
         self._interrupted = False
         self._land_traj = None
         sq_err, n_err, max_err = 0.0, 0, 0.0
@@ -379,10 +418,14 @@ class Flight:
             with GarbageOffPath() as garbage:
                 while True:
                     garbage.collect()
-                    s = self._next_state(pacer, mark)
+                    s = self._next_state(self._pacer, mark)
                     if s is None:
                         continue
                     mark = s.mark
+                    if self._phase is Phase.PRESTREAM:
+                        probe = self._rate_probe
+                        probe[0] += 1
+                        probe[2] = s.vehicle_time_s
                     t0 = time.perf_counter()
                     t_v = s.vehicle_time_s
                     dt = min(max(t_v - last_tv, 0.0), 0.1)
@@ -391,10 +434,15 @@ class Flight:
                     airborne = self._phase in AIRBORNE
                     if airborne:
                         ref = self._reference(t_v)
+                        self._ref = ref
                         try:
                             sp = ctl.command(state, ref, dt)
                         except ControllerError as e:
                             raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+                    elif self._phase in (Phase.TOUCHDOWN, Phase.DISARM) and self.mode == "attitude":
+                        # On the ground: zero thrust and the attitude it has, so nothing is corrected
+                        # against the ground (a level command on a slope tips it).
+                        sp = AttitudeSetpoint(thrust=0.0, attitude_quat=np.array(state.attitude_quat, dtype=float))
                     else:
                         yaw = state.euler_rad[2]
                         sp = idle_setpoint(self.mode, yaw)
@@ -431,8 +479,12 @@ class Flight:
                             e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
                             sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
                     else:
-                        ref = _hold_ref(state.position_ned_m, yaw)
+                        ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
                         info = idle_info(ctl, sp)
+                        if self._phase in (Phase.TOUCHDOWN, Phase.DISARM):
+                            td = self.result.touchdown
+                            td["max_tilt_deg"] = max(td.get("max_tilt_deg", 0.0),
+                                                     math.degrees(tilt_from_quat(state.attitude_quat)))
                     age = state.age_s
                     # Timing statistics are those of the flying loop; on the ground the loop is
                     # paced on purpose and the figures would say nothing about the controller.
@@ -503,6 +555,7 @@ class Flight:
         wall_in_phase = time.monotonic() - self._phase_wall0
         if ph is Phase.PRESTREAM:
             if wall_in_phase >= fc.pre_stream_s:
+                self._measure_state_rate()
                 self._enter(Phase.ARM, t_v)
                 self._submit(self._arm_until_accepted)
                 self._confirm_deadline = math.inf
@@ -555,22 +608,79 @@ class Flight:
                 self._start_landing(end.position_ned_m, t_v)
             elif ph is Phase.LAND:
                 self._detect_touchdown(s, st, t_v)
-            elif ph is Phase.TOUCHDOWN and t >= IDLE_AFTER_TOUCHDOWN_S:
-                self._enter(Phase.DISARM, t_v)
-                self._submit(self.link.arm, False)
+            elif ph is Phase.TOUCHDOWN:
+                self._await_land_detector(st, t_v)
             elif ph is Phase.DISARM:
-                res = self._done()
-                if res is not None and not res.ok:
-                    self._say("warning", f"{res.describe()}; forcing the disarm on the ground")
-                    self._submit(self.link.arm, False, True)
-                if not st.armed:
-                    self._say("disarmed", "landed and disarmed")
-                    self._enter(Phase.DONE, t_v)
-                    if self._interrupted:
-                        raise _Stop(ExitReason.INTERRUPTED, "landed and disarmed after the interrupt")
-                elif time.monotonic() - self._phase_wall0 > 2 * CONFIRM_TIMEOUT_S:
-                    raise _Stop(ExitReason.REFUSED, "the vehicle stays armed after disarm commands; "
-                                "disarm it from the ground station")
+                self._disarm_with_consent(st, t_v)
+
+    def _measure_state_rate(self) -> None:
+        """The state rate that arrived during prestream (vehicle clock); when it is short of the
+        asked rate, say so and run the loop on each state as it comes instead of on ticks that
+        would find none."""
+        n, t0, t1 = self._rate_probe
+        got = (n - 1) / (t1 - t0) if n > 1 and t1 > t0 else math.nan
+        loop = "state" if self._pacer is None else "timer"
+        if math.isfinite(got) and got < STATE_RATE_SHORT * self.rate_hz and self._pacer is not None:
+            self._pacer = None
+            loop = "state"
+            self._say("warning", f"the vehicle streams the state at {got:.0f} Hz, {self.rate_hz:g} Hz asked (it "
+                      "acknowledged the request): the loop runs on each state as it arrives")
+        self.result.state_rate = {"asked_hz": self.rate_hz, "received_hz": None if not math.isfinite(got) else got,
+                                  "loop": loop}
+
+    def _await_land_detector(self, st, t_v: float) -> None:
+        """Idle on the ground until the vehicle's land detector says landed, then disarm."""
+        wall = time.monotonic() - self._phase_wall0
+        if st.landed_state is None:
+            agreed = wall >= IDLE_AFTER_TOUCHDOWN_S      # a vehicle without a land detector report
+        else:
+            agreed = st.landed_state == LANDED_STATE_ON_GROUND
+        if not st.armed:
+            self._say("disarmed", "landed; the vehicle disarmed by itself")
+            self.result.touchdown["disarm"] = "by the vehicle"
+            self._finish_landed(t_v)
+        elif agreed or wall >= LAND_DETECT_TIMEOUT_S:
+            self.result.touchdown["land_detector_s"] = wall if agreed else None
+            if not agreed:
+                self._say("warning", f"the vehicle's land detector has not said landed {LAND_DETECT_TIMEOUT_S:g} s "
+                          "after touchdown; asking to disarm anyway (it decides)")
+            self._enter(Phase.DISARM, t_v)
+            self._disarm_refusals = 0
+            self._disarm_next = 0.0
+
+    def _disarm_with_consent(self, st, t_v: float) -> None:
+        """Disarm, asked again while the vehicle refuses; never forced unless --force-disarm."""
+        now = time.monotonic()
+        res = self._done()
+        if res is not None and not res.ok and res.result is not None:
+            self._disarm_refusals += 1
+            said = f" ({st.last_text})" if st.last_text else ""
+            self._event("warning", f"disarm refused: {res.describe()}{said}")
+        if not st.armed:
+            self._say("disarmed", "landed and disarmed")
+            self.result.touchdown.setdefault("disarm", "accepted")
+            self.result.touchdown["disarm_refusals"] = self._disarm_refusals
+            self._finish_landed(t_v)
+            return
+        if now - self._phase_wall0 > DISARM_TIMEOUT_S:
+            if self.force_disarm and self.result.touchdown.get("disarm") != "FORCED":
+                self._say("warning", "FORCED DISARM (--force-disarm): overriding the vehicle's refusal "
+                          f"({self._disarm_refusals} times: {st.last_text or 'not landed'})")
+                self.result.touchdown["disarm"] = "FORCED"
+                self._submit(self.link.arm, False, True)
+                self._phase_wall0 = now - DISARM_TIMEOUT_S + 2 * CONFIRM_TIMEOUT_S
+                return
+            raise _Stop(ExitReason.REFUSED, f"the vehicle refused to disarm for {DISARM_TIMEOUT_S:g} s "
+                        f"({st.last_text or 'no reason given'}); it is idle on the ground. Disarm it from "
+                        "the ground station, or run with --force-disarm to override its safety check")
+        if self._future is None and now >= self._disarm_next:
+            self._disarm_next = now + DISARM_RETRY_S
+            self._submit(self.link.arm, False, False, 1)
+
+    def _finish_landed(self, t_v: float) -> None:
+        self._enter(Phase.DONE, t_v)
+        if self._interrupted:
+            raise _Stop(ExitReason.INTERRUPTED, "landed and disarmed after the interrupt")
 
     def _check_mode(self, st, ph: Phase) -> None:
         if ph in (Phase.TOUCHDOWN, Phase.DISARM):
@@ -593,14 +703,22 @@ class Flight:
         self._say("land", "landing")
 
     def _detect_touchdown(self, s: StateSample, st, t_v: float) -> None:
-        height = float(self._home.position_ned_m[2] - s.state.position_ned_m[2])
-        slow = abs(float(s.state.velocity_ned_m_s[2])) < TOUCHDOWN_SPEED_M_S
-        down = (st.landed_state == LANDED_STATE_ON_GROUND) or height < TOUCHDOWN_HEIGHT_M
+        z, vz = float(s.state.position_ned_m[2]), float(s.state.velocity_ned_m_s[2])
+        height = float(self._home.position_ned_m[2]) - z
+        why = None
+        if st.landed_state == LANDED_STATE_ON_GROUND:
+            why = "the land detector"
+        elif height < TOUCHDOWN_HEIGHT_M and abs(vz) < TOUCHDOWN_SPEED_M_S:
+            why = "the estimate at the ground"
+        elif float(self._ref.position_ned_m[2]) - z > STALL_BELOW_M and abs(vz) < STALL_SPEED_M_S:
+            why = f"the descent stalled {height:.2f} m above the start by the estimate"
         t_land = t_v - self._phase_t0
-        if down and slow and t_land > 0.5 * self._land_traj.duration_s:
+        if why and t_land > 0.5 * self._land_traj.duration_s:
             if self._touch_t is None:
                 self._touch_t = t_v
             if t_v - self._touch_t >= TOUCHDOWN_HOLD_S:
+                self.result.touchdown = {"by": why, "height_m": height, "landed_state": st.landed_state}
+                self._say("touchdown", f"touchdown ({why}): idle thrust, waiting for the vehicle's land detector")
                 self._enter(Phase.TOUCHDOWN, t_v)
         else:
             self._touch_t = None

@@ -353,41 +353,71 @@ class FlightSummary:
     age_p99_ms: float
     deadline_misses: int
     saturated_pct: float
-    phases: tuple[str, ...]
+    phases: tuple[str, ...]              # the phases of the steps counted (tilt, timing)
+    latency_p50_ms: float = math.nan     # state arrival -> setpoint sent (age + compute + send)
+    latency_p99_ms: float = math.nan
+    track_phases: tuple[str, ...] = ()   # the phases the position error covers
 
     def line(self) -> str:
-        return (f"position error RMS {self.rms_position_error_m:.3f} m max {self.max_position_error_m:.3f} m, "
-                f"max tilt {self.max_tilt_deg:.1f} deg, compute p50 {self.compute_p50_us:.0f} us "
-                f"p99 {self.compute_p99_us:.0f} us, state age p50 {self.age_p50_ms:.1f} ms "
-                f"p99 {self.age_p99_ms:.1f} ms, deadline misses {self.deadline_misses}, "
-                f"saturated {self.saturated_pct:.1f} %, {self.steps} steps in {self.duration_s:.1f} s")
+        from .summary import tracking_line
+        return (tracking_line(self.rms_position_error_m, self.max_position_error_m, self.max_tilt_deg,
+                              self.latency_p50_ms, self.latency_p99_ms, self.deadline_misses, self.steps,
+                              self.track_phases, self.phases)
+                + f"; compute p50 {self.compute_p50_us:.0f} µs p99 {self.compute_p99_us:.0f} µs, state age p50 "
+                  f"{self.age_p50_ms:.1f} ms p99 {self.age_p99_ms:.1f} ms, saturated {self.saturated_pct:.1f} %, "
+                  f"{self.duration_s:.1f} s")
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["phases"] = list(self.phases)
+        d["track_phases"] = list(self.track_phases)
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
 def summarize(data: LogData, phases: Sequence[str] | None = None) -> FlightSummary:
-    """Summary over the rows of ``phases`` (all rows when None). Position error is the world-frame
-    distance between the state and the reference."""
+    """Summary over the rows of ``phases``. None: a flight's own phases decide (offboard.summary):
+    the position error over the track phase, tilt and timing over the airborne phases, the ground
+    left out; a log with none of a flight's phase names is summarized whole. Position error is the
+    world-frame distance between the state and the reference."""
+    from .summary import AIRBORNE_PHASES, TRACK_PHASES
+    track = phases
+    if not phases:
+        flight_rows = np.isin(data.phase, list(AIRBORNE_PHASES))
+        phases, track = (AIRBORNE_PHASES, TRACK_PHASES) if flight_rows.any() or _is_flight(data) else (None, None)
     mask = np.ones(len(data), dtype=bool) if not phases else np.isin(data.phase, list(phases))
+    tmask = mask if not track else np.isin(data.phase, list(track))
     c = {k: v[mask] for k, v in data.columns.items()}
     n = int(mask.sum())
     if n == 0:
         nan = math.nan
-        return FlightSummary(0, 0.0, nan, nan, nan, nan, nan, nan, nan, 0, nan, tuple(phases or ()))
-    err = np.sqrt((c["x_m"] - c["ref_x_m"]) ** 2 + (c["y_m"] - c["ref_y_m"]) ** 2 + (c["z_m"] - c["ref_z_m"]) ** 2)
+        return FlightSummary(0, 0.0, nan, nan, nan, nan, nan, nan, nan, 0, nan, tuple(phases or ()),
+                             track_phases=tuple(track or ()))
+    ct = {k: data.columns[k][tmask] for k in ("x_m", "y_m", "z_m", "ref_x_m", "ref_y_m", "ref_z_m")}
+    err = np.sqrt((ct["x_m"] - ct["ref_x_m"]) ** 2 + (ct["y_m"] - ct["ref_y_m"]) ** 2
+                  + (ct["z_m"] - ct["ref_z_m"]) ** 2)
+    if not len(err):
+        err = np.array([math.nan])
+    latency_ms = (c["state_age_s"] * 1e3 + (c["compute_us"] + c["send_us"]) * 1e-3) if "send_us" in c \
+        else np.array([math.nan])
     tilt = np.degrees(np.arccos(np.clip(np.cos(c["phi_rad"]) * np.cos(c["theta_rad"]), -1.0, 1.0)))
     sat = (c["sat_thrust"] > 0) | (c["sat_attitude"] > 0)
     return FlightSummary(
         steps=n, duration_s=float(c["t_s"][-1] - c["t_s"][0]),
-        rms_position_error_m=float(np.sqrt(np.nanmean(err ** 2))), max_position_error_m=float(np.nanmax(err)),
+        rms_position_error_m=float(np.sqrt(np.nanmean(err ** 2))) if np.isfinite(err).any() else math.nan,
+        max_position_error_m=float(np.nanmax(err)) if np.isfinite(err).any() else math.nan,
         max_tilt_deg=float(np.nanmax(tilt)),
         compute_p50_us=_pct(c["compute_us"], 50), compute_p99_us=_pct(c["compute_us"], 99),
         age_p50_ms=_pct(c["state_age_s"], 50) * 1e3, age_p99_ms=_pct(c["state_age_s"], 99) * 1e3,
         deadline_misses=int(np.nansum(c["deadline_miss"] > 0)), saturated_pct=float(100.0 * sat.mean()),
-        phases=tuple(sorted(set(data.phase[mask].tolist()))))
+        phases=tuple(p for p in (phases or sorted(set(data.phase[mask].tolist()))) if p in set(data.phase[mask])),
+        latency_p50_ms=_pct(latency_ms, 50), latency_p99_ms=_pct(latency_ms, 99),
+        track_phases=tuple(track) if track else tuple(sorted(set(data.phase[mask].tolist()))))
+
+
+def _is_flight(data: LogData) -> bool:
+    """The log is a flight's (it has offboard.flight's ground phases), even if never airborne."""
+    from .flight import GROUND_PHASES
+    return bool(np.isin(data.phase, [p.value for p in GROUND_PHASES]).any())
 
 
 def _pct(x: np.ndarray, q: float) -> float:

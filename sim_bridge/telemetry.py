@@ -31,7 +31,11 @@ CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABIL
                 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
                 | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+                | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                # Formerly SET_ACTUATOR_TARGET (MAVLink renamed the bit when PX4 dropped the
+                # message): sim_bridge takes SET_ACTUATOR_CONTROL_TARGET, and says so, so that
+                # offboard decides from what the vehicle claims (offboard.link.px4.mode_refusal).
+                | M.MAV_PROTOCOL_CAPABILITY_RESERVED3)
 
 
 @dataclass(frozen=True)

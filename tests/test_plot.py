@@ -26,7 +26,7 @@ def flight_log(request, tmp_path_factory):
     with FlightLog(d, controller=ctrl, meta={"trajectory": "figure8"}) as log:
         for k, (t, z, info) in enumerate(zip(res.t_s, res.z, res.infos)):
             log.record_step(t, sim.measure(t, z), traj.sample(t), info, 0.002 + 0.001 * (k % 3), 3e-5 + 1e-6 * (k % 7),
-                            1e-5, k % 500 == 0, "track" if t < traj.duration_s else "hold")
+                            1e-5, k % 500 == 0, "track" if t < traj.duration_s else "land")
     return d, res
 
 
@@ -45,9 +45,13 @@ def test_plot_json_matches_the_log(flight_log, tmp_path, capsys):
     out = tmp_path / "r.png"
     assert main(["plot", str(d), "--out", str(out), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s["steps"] == len(res.t_s)
-    assert s["rms_position_error_m"] == pytest.approx(res.rms(), rel=1e-4)
-    assert s["max_position_error_m"] == pytest.approx(res.max(), rel=1e-4)
+    assert s["steps"] == len(res.t_s)                    # every row is airborne (track, land)
+    assert s["phases"] == ["track", "land"] and s["track_phases"] == ["track"]
+    data = read_log(d)
+    sel = data.phase == "track"                          # the position error covers the track phase only
+    err = np.sqrt(sum((data.col(f"{a}_m")[sel] - data.col(f"ref_{a}_m")[sel]) ** 2 for a in "xyz"))
+    assert s["rms_position_error_m"] == pytest.approx(float(np.sqrt(np.mean(err ** 2))), rel=1e-9)
+    assert s["max_position_error_m"] == pytest.approx(float(err.max()), rel=1e-9)
     tilt = np.degrees(np.arccos(np.cos(res.z[:, 3]) * np.cos(res.z[:, 4]))).max()
     assert s["max_tilt_deg"] == pytest.approx(tilt, rel=1e-4)
     assert s["deadline_misses"] == int(np.ceil(len(res.t_s) / 500))
@@ -58,10 +62,10 @@ def test_plot_json_matches_the_log(flight_log, tmp_path, capsys):
 
 def test_phase_filter(flight_log, capsys):
     d, res = flight_log
-    assert main(["plot", str(d), "--no-png", "--json", "--phase", "hold"]) == 0
+    assert main(["plot", str(d), "--no-png", "--json", "--phase", "land"]) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s["phases"] == ["hold"] and s["steps"] < len(res.t_s) and s["report"] is None
-    assert summarize(read_log(d), ["hold"]).steps == s["steps"]
+    assert s["phases"] == ["land"] and s["steps"] < len(res.t_s) and s["report"] is None
+    assert summarize(read_log(d), ["land"]).steps == s["steps"]
     assert main(["plot", str(d), "--no-png", "--phase", "nope"]) == 2
 
 

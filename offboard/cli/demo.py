@@ -124,17 +124,8 @@ def sim_argv(args, config: str, port: int | None) -> list[str]:
 
 
 def summary_line(result, setup, backend: str, report: Path | None) -> str:
-    t = result.timing
-    def ms(x):
-        return f"{x:.2f} ms" if x is not None else "n/a"
-    rms = f"{result.track_rms_m:.3f}" if result.track_rms_m == result.track_rms_m else "n/a"
-    mx = f"{result.track_max_m:.3f}" if result.track_max_m == result.track_max_m else "n/a"
-    return (f"demo: {setup.trajectory} in {setup.mode} mode via {backend}: position error RMS {rms} m "
-            f"max {mx} m, max tilt {result.max_tilt_deg:.1f} deg, loop latency p50 "
-            f"{ms(t.get('latency_ms_p50'))} p99 {ms(t.get('latency_ms_p99'))}, "
-            f"{t.get('deadline_misses', 0)} deadline misses ({t.get('late_ticks', 0)} late ticks), "
-            f"{t.get('steps', 0)} steps; "
-            f"{result.reason.text} (exit {result.exit_code})"
+    from ..summary import result_line
+    return (f"demo: {setup.trajectory} in {setup.mode} mode via {backend}: {result_line(result)}"
             + (f"; report {report}" if report else ""))
 
 

@@ -52,7 +52,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"offboard plot: error: {e}", file=sys.stderr)
         return 2
     if summary.steps == 0:
-        print(f"offboard plot: error: no steps in phase {', '.join(args.phase)} of {log_dir}", file=sys.stderr)
+        which = f"in phase {', '.join(args.phase)}" if args.phase else "airborne (takeoff, track, land: the vehicle never took off)"
+        print(f"offboard plot: error: no steps {which} in {log_dir}", file=sys.stderr)
         return 2
     if args.json:
         d = summary.as_dict()

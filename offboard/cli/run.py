@@ -82,6 +82,10 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-feedforward", action="store_true",
                    help="drop the trajectory feedforward (to compare tracking with and without)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
+    p.add_argument("--force-disarm", action="store_true",
+                   help="after landing, if the vehicle still refuses to disarm (its land detector says "
+                        "not landed) for 12 s, FORCE the disarm (param2 = 21196), overriding the flight "
+                        "stack's safety check. Off by default: offboard only asks, and exits 4 if refused")
 
 
 def register(subparsers) -> None:
@@ -125,6 +129,7 @@ class FlightSetup:
     trajectory: str
     rate_hz: float
     controller: object
+    force_disarm: bool = False      # --force-disarm: override a refused disarm after landing
 
 
 def setup_flight(args) -> FlightSetup:
@@ -156,7 +161,8 @@ def setup_flight(args) -> FlightSetup:
                           "(MAVSDK reads the socket on its own thread); set it to 0 or drop --busy-poll-us")
     trajectory = args.trajectory or fc.trajectory
     check_trajectory(cfg, fc, trajectory)
-    return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller)
+    return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller,
+                       force_disarm=bool(getattr(args, "force_disarm", False)))
 
 
 def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str) -> None:
@@ -212,7 +218,7 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
             f = Flight(link, setup.controller, setup.fc, setup.trajectory, setup.rate_hz,
                        sync_state=sync_state, log=log,
                        trajectory_options=setup.fc.options_for(setup.trajectory), echo=echo,
-                       connected=connected)
+                       connected=connected, force_disarm=setup.force_disarm)
             f._t_wall0 = t_log0     # one time base in events.csv across reconnects
             return f
 
@@ -284,5 +290,7 @@ def main(args) -> int:
         out["log_dir"] = str(log_dir)
         print(json.dumps(out))
     else:
+        from ..summary import result_line
+        print(f"offboard: {setup.trajectory} in {setup.mode} mode via {args.link}: {result_line(result)}")
         print(f"offboard: logs in {log_dir}", file=sys.stderr)
     return result.exit_code

@@ -61,7 +61,8 @@ class VehicleStatus:
     system_status: int
     heartbeat_age_s: float
     landed_state: int | None = None      # MAV_LANDED_STATE: 1 on ground, 2 in air, 4 landing
-    last_text: str = ""                  # newest STATUSTEXT, for error messages
+    last_text: str = ""                  # newest STATUSTEXT (or EVENT in words), for error messages
+    autopilot: int = 0                   # HEARTBEAT autopilot type (MAV_AUTOPILOT: 12 PX4, 3 ArduPilot)
 
 
 @dataclass
@@ -77,6 +78,7 @@ class LinkCounters:
     heartbeats_sent: int = 0
     commands_sent: int = 0
     acks_received: int = 0
+    acks_superseded: int = 0         # an ACK replaced by a later one for the same command (PX4's DO_SET_MODE)
     backend_resends_suppressed: int = 0   # MAVSDK's own 20 Hz re-sends we kept off the wire
     wrong_peer: int = 0              # good frames from another system/component than the vehicle, ignored
     wrong_address: int = 0           # UDP datagrams from another address while the vehicle talks, unparsed
@@ -138,6 +140,10 @@ class Link(Protocol):
 
     def status(self) -> VehicleStatus | None:
         """The vehicle's last HEARTBEAT, None before the first."""
+
+    def autopilot_version(self, timeout_s: float) -> Any:
+        """The vehicle's AUTOPILOT_VERSION message (asked for when not heard yet), None when it
+        does not answer within ``timeout_s``."""
 
     def send_setpoint(self, sp: Setpoint, time_boot_ms: int) -> None:
         """Encode and send one setpoint (raises NotFiniteSetpoint on NaN)."""

@@ -150,6 +150,10 @@ class MavsdkLink:
         self.telemetry.subscribe_position_velocity_ned(self._on_position)
         return st
 
+    def autopilot_version(self, timeout_s: float):
+        """The vehicle's AUTOPILOT_VERSION (MAVSDK asks for it itself; asked here too)."""
+        return self.commander.autopilot_version(timeout_s)
+
     def close(self) -> None:
         if self._closed:
             return

@@ -25,11 +25,33 @@ CMD_DO_SET_MODE = 176
 CMD_COMPONENT_ARM_DISARM = 400
 CMD_NAV_LAND = 21
 CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+MSG_ID_AUTOPILOT_VERSION = 148
 FORCE_ARM_MAGIC = 21196
+# How long after a DO_SET_MODE ACK a later one may still come (s): PX4's commander answers a few
+# ms after its MAVLink receiver; on a loaded machine, tens of ms.
+SET_MODE_FINAL_ACK_S = 0.25
 
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
+
+# HEARTBEAT autopilot types.
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_AUTOPILOT_PX4 = 12
+AUTOPILOT_NAMES = {MAV_AUTOPILOT_ARDUPILOTMEGA: "ArduPilot", MAV_AUTOPILOT_PX4: "PX4"}
+
+# AUTOPILOT_VERSION.capabilities bits (MAV_PROTOCOL_CAPABILITY) that say which setpoints a vehicle
+# takes. 1024 was SET_ACTUATOR_TARGET; MAVLink renamed it RESERVED3 when the flight stacks dropped
+# SET_ACTUATOR_CONTROL_TARGET (PX4 around v1.14): a vehicle that still takes it says so with it.
+CAP_FTP = 32
+CAP_SET_ATTITUDE_TARGET = 64
+CAP_SET_ACTUATOR_TARGET = 1024
+#: The capability each output mode needs (mode name as offboard.controller's).
+MODE_CAPABILITY = {"thrust-torque": CAP_SET_ACTUATOR_TARGET, "rates": CAP_SET_ATTITUDE_TARGET,
+                   "attitude": CAP_SET_ATTITUDE_TARGET}
+MODE_MESSAGE = {"thrust-torque": "SET_ACTUATOR_CONTROL_TARGET", "rates": "SET_ATTITUDE_TARGET",
+                "attitude": "SET_ATTITUDE_TARGET"}
 
 ACK_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
              4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
@@ -65,6 +87,30 @@ OFFBOARD = Px4Mode(MAIN_OFFBOARD)
 HOLD = Px4Mode(MAIN_AUTO, SUB_LOITER)
 LAND = Px4Mode(MAIN_AUTO, SUB_LAND)
 RTL = Px4Mode(MAIN_AUTO, SUB_RTL)
+
+
+def flight_sw_version(version: int) -> str:
+    """AUTOPILOT_VERSION.flight_sw_version (major, minor, patch, type bytes) as 'v1.15.0'; empty
+    for 0.0.0 (a development build, as PX4 main's SITL reports)."""
+    major, minor, patch = (version >> 24) & 0xFF, (version >> 16) & 0xFF, (version >> 8) & 0xFF
+    return f"v{major}.{minor}.{patch}" if major or minor or patch else ""
+
+
+def mode_refusal(mode: str, capabilities: int, autopilot: int, version: str = "") -> str | None:
+    """Why a vehicle with these AUTOPILOT_VERSION ``capabilities`` cannot fly output ``mode``
+    (None: it can). Names the mode, the message it needs and what to use instead."""
+    need = MODE_CAPABILITY[mode]
+    if capabilities & need:
+        return None
+    stack = AUTOPILOT_NAMES.get(autopilot, f"autopilot type {autopilot}")
+    takes = [m for m, bit in MODE_CAPABILITY.items() if capabilities & bit]
+    why = (f"--mode {mode} sends {MODE_MESSAGE[mode]}, and this vehicle ({stack}"
+           f"{' ' + version if version else ''}) does not take it: its AUTOPILOT_VERSION does not claim "
+           f"that capability")
+    if mode == "thrust-torque" and autopilot == MAV_AUTOPILOT_PX4:
+        why += (" (PX4 dropped SET_ACTUATOR_CONTROL_TARGET around v1.14; thrust and torque setpoints "
+                "exist only over ROS 2 / uXRCE-DDS)")
+    return why + (f"; use --mode {takes[0]}" if takes else "; it claims no setpoint message offboard sends")
 
 
 def ack_name(result: int | None) -> str:

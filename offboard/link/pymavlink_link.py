@@ -18,7 +18,7 @@ from . import CommandResult, LinkCounters, StreamResult, VehicleStatus
 from .assembler import StateAssembler, StateSample
 from .encode import encode_setpoint, setpoint_frame
 from .px4 import (CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND,
-                  CMD_SET_MESSAGE_INTERVAL, FORCE_ARM_MAGIC, HOLD, LAND,
+                  CMD_SET_MESSAGE_INTERVAL, FORCE_ARM_MAGIC, HOLD, LAND, SET_MODE_FINAL_ACK_S,
                   MODE_FLAG_CUSTOM_MODE_ENABLED, Px4Mode)
 from .transport import ACK_TIMEOUT_S, Commander, Transport
 
@@ -136,8 +136,11 @@ class PymavlinkLink:
         """Nothing to stop: this backend sends a setpoint only when asked to."""
 
     def command_long(self, command: int, params: tuple[float, ...], what: str = "",
-                     retries: int = 3, timeout_s: float = ACK_TIMEOUT_S) -> CommandResult:
-        return self.commander.command_long(command, params, what, retries, timeout_s)
+                     retries: int = 3, timeout_s: float = ACK_TIMEOUT_S, final_ack_s: float = 0.0) -> CommandResult:
+        return self.commander.command_long(command, params, what, retries, timeout_s, final_ack_s)
+
+    def autopilot_version(self, timeout_s: float):
+        return self.commander.autopilot_version(timeout_s)
 
     def request_streams(self, rate_hz: float) -> list[StreamResult]:
         out = []
@@ -150,7 +153,7 @@ class PymavlinkLink:
 
     def set_mode(self, mode: Px4Mode, retries: int = 3) -> CommandResult:
         return self.command_long(CMD_DO_SET_MODE, (MODE_FLAG_CUSTOM_MODE_ENABLED, mode.main, mode.sub),
-                                 what=f"set mode {mode.name}", retries=retries)
+                                 what=f"set mode {mode.name}", retries=retries, final_ack_s=SET_MODE_FINAL_ACK_S)
 
     def arm(self, arm: bool, force: bool = False, retries: int = 3) -> CommandResult:
         return self.command_long(CMD_COMPONENT_ARM_DISARM,

@@ -24,7 +24,7 @@ from .datagram import DatagramFramer  # noqa: E402
 from .trust import RefusalReporter  # noqa: E402
 from .px4 import (MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER,  # noqa: E402
                   MAV_TYPE_ONBOARD_CONTROLLER, MODE_FLAG_SAFETY_ARMED, Px4Mode,
-                  ACK_IN_PROGRESS, ACK_TEMPORARILY_REJECTED)
+                  ACK_IN_PROGRESS, ACK_TEMPORARILY_REJECTED, CMD_REQUEST_MESSAGE, MSG_ID_AUTOPILOT_VERSION)
 
 # HEARTBEAT types that are not a vehicle: GCS, onboard controller, gimbal, ADSB, camera...
 NOT_A_VEHICLE_TYPES = frozenset({6, 18, 26, 27, 30, 31})
@@ -71,6 +71,9 @@ class Transport:
         self._last_hb_t = 0.0
         self._status_cache: tuple | None = None
         self._landed_state: int | None = None
+        self.autopilot_version = None          # the vehicle's AUTOPILOT_VERSION message, once heard
+        self._version_event = threading.Event()
+        self.event_handlers: list[Callable] = []   # called with each EVENT message from the vehicle
         self._last_text = ""
         self.heartbeat_enabled = True
         # Signing and peer filtering (offboard.link.trust): refusals counted, reported <= 1/s.
@@ -403,6 +406,21 @@ class Transport:
             self._landed_state = int(msg.landed_state)
         elif t == "STATUSTEXT" and msg.get_srcSystem() == self.target_system:
             self._last_text = str(msg.text).rstrip("\x00")
+        elif t == "AUTOPILOT_VERSION" and self.from_vehicle(msg):
+            self.autopilot_version = msg
+            self._version_event.set()
+        elif t == "EVENT" and self.from_vehicle(msg):
+            for h in self.event_handlers:
+                h(msg)
+
+    def set_last_text(self, text: str) -> None:
+        """What the vehicle said last in words (STATUSTEXT, or an EVENT put into words)."""
+        self._last_text = text
+
+    def wait_autopilot_version(self, timeout_s: float):
+        """The vehicle's AUTOPILOT_VERSION once it has come (None after ``timeout_s``)."""
+        self._version_event.wait(timeout_s)
+        return self.autopilot_version
 
     def wait_heartbeat(self, timeout_s: float) -> VehicleStatus:
         if not self._hb_event.wait(timeout_s):
@@ -427,11 +445,11 @@ class Transport:
         cache = self._status_cache
         if cache is None or cache[0] is not hb:
             cache = (hb, hb.get_srcSystem(), hb.get_srcComponent(), Px4Mode.from_custom_mode(int(hb.custom_mode)),
-                     bool(hb.base_mode & MODE_FLAG_SAFETY_ARMED), int(hb.system_status))
+                     bool(hb.base_mode & MODE_FLAG_SAFETY_ARMED), int(hb.system_status), int(hb.autopilot))
             self._status_cache = cache
-        _, sysid, compid, mode, armed, system_status = cache
+        _, sysid, compid, mode, armed, system_status, autopilot = cache
         return VehicleStatus(sysid, compid, mode, armed, system_status, time.monotonic() - t,
-                             self._landed_state, self._last_text)
+                             self._landed_state, self._last_text, autopilot)
 
 
 ACK_TIMEOUT_S = 1.0
@@ -443,6 +461,7 @@ class Commander:
     def __init__(self, transport: Transport):
         self.transport = transport
         self._acks: dict[int, int] = {}
+        self._ack_n: dict[int, int] = {}        # ACKs heard per command (a later one replaces an earlier)
         self._ack_cond = threading.Condition()
         transport.handlers.append(self._on_message)
 
@@ -451,12 +470,15 @@ class Commander:
             self.transport.counters.acks_received += 1
             with self._ack_cond:
                 self._acks[int(msg.command)] = int(msg.result)
+                self._ack_n[int(msg.command)] = self._ack_n.get(int(msg.command), 0) + 1
                 self._ack_cond.notify_all()
 
     def command_long(self, command: int, params: tuple[float, ...], what: str = "",
-                     retries: int = 3, timeout_s: float = ACK_TIMEOUT_S) -> CommandResult:
+                     retries: int = 3, timeout_s: float = ACK_TIMEOUT_S, final_ack_s: float = 0.0) -> CommandResult:
         """Send COMMAND_LONG and wait for its ACK; resend (confirmation + 1) on silence or a
-        temporary rejection, up to ``retries`` attempts."""
+        temporary rejection, up to ``retries`` attempts. ``final_ack_s`` > 0: after an ACK, wait
+        that long for a later one and take the last (PX4 answers DO_SET_MODE twice: ACCEPTED from
+        its MAVLink receiver, then the commander's real answer a few ms later)."""
         tr = self.transport
         p = list(params) + [0.0] * (7 - len(params))
         result: int | None = None
@@ -466,20 +488,20 @@ class Commander:
             tr.send(mavlink.MAVLink_command_long_message(
                 tr.target_system or 1, tr.target_component or 1, command, attempt - 1, *p))
             tr.counters.commands_sent += 1
-            result = self._wait_ack(command, timeout_s)
+            result = self._wait_ack(command, timeout_s, final_ack_s)
             if result is not None and result != ACK_TEMPORARILY_REJECTED:
                 return CommandResult(command, result, attempt, what)
             if result == ACK_TEMPORARILY_REJECTED and attempt < retries:
                 time.sleep(min(0.5, timeout_s))
         return CommandResult(command, result, retries, what)
 
-    def _wait_ack(self, command: int, timeout_s: float) -> int | None:
+    def _wait_ack(self, command: int, timeout_s: float, final_ack_s: float = 0.0) -> int | None:
         deadline = time.monotonic() + timeout_s
         with self._ack_cond:
             while True:
                 r = self._acks.get(command)
                 if r is not None and r != ACK_IN_PROGRESS:
-                    return r
+                    return self._final_ack(command, final_ack_s) if final_ack_s > 0 else r
                 if r == ACK_IN_PROGRESS:
                     # the command is running: give it the full timeout again
                     self._acks.pop(command, None)
@@ -488,4 +510,23 @@ class Commander:
                 if left <= 0:
                     return None
                 self._ack_cond.wait(left)
+
+    def autopilot_version(self, timeout_s: float):
+        """Ask for the vehicle's AUTOPILOT_VERSION (MAV_CMD_REQUEST_MESSAGE) unless it came
+        already; the message, or None when none came within ``timeout_s``."""
+        tr = self.transport
+        if tr.autopilot_version is None:
+            self.command_long(CMD_REQUEST_MESSAGE, (MSG_ID_AUTOPILOT_VERSION,), what="request AUTOPILOT_VERSION",
+                              retries=2, timeout_s=min(ACK_TIMEOUT_S, timeout_s))
+        return tr.wait_autopilot_version(timeout_s)
+
+    def _final_ack(self, command: int, window_s: float) -> int:
+        """The last ACK of ``command`` heard within ``window_s`` of the first (lock held)."""
+        n, end = self._ack_n.get(command, 0), time.monotonic() + window_s
+        while (left := end - time.monotonic()) > 0:
+            self._ack_cond.wait(left)
+            if self._ack_n.get(command, 0) != n:
+                n = self._ack_n[command]
+                self.transport.counters.acks_superseded += 1
+        return self._acks[command]
 
