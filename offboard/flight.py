@@ -43,7 +43,7 @@ from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat
 from .link import CommandResult, Link, LinkError, NoHeartbeatError
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
-from .link.px4 import ACK_TEMPORARILY_REJECTED, OFFBOARD, flight_sw_version, mode_refusal
+from .link.px4 import ACK_TEMPORARILY_REJECTED, CAP_FTP, OFFBOARD, flight_sw_version, mode_refusal
 from .loop import GarbageOffPath, LoopStats, Pacer
 from .state import AttitudeSetpoint, Setpoint
 from .trajectory import Reference
@@ -342,14 +342,30 @@ class Flight:
                                          fc.takeoff_speed_m_s, self._yaw0)
         self._loop(first)
 
+    def _on_vehicle_text(self, ev) -> None:
+        """An EVENT from the vehicle in words: console and event log (its protocol-level ones,
+        such as the arming-check summaries, only to the log)."""
+        line = f"vehicle {ev.level}: {ev.text}"
+        if ev.level in ("protocol", "debug", "disabled"):
+            self._event("vehicle", line)
+        else:
+            self._say("vehicle", line)
+
     def _check_mode_capability(self, st) -> None:
         """Refuse, before arming, an output mode the vehicle says it does not take (its
         AUTOPILOT_VERSION capabilities); a vehicle that does not answer is flown, with a warning."""
+        events = self.link.events
+        events.on_text = self._on_vehicle_text
         av = self.link.autopilot_version(CAPABILITY_TIMEOUT_S)
         if av is None:
+            self._event("events", events.without_metadata("no AUTOPILOT_VERSION"))
             self._say("warning", f"the vehicle sent no AUTOPILOT_VERSION within {CAPABILITY_TIMEOUT_S:g} s: cannot "
                       f"tell whether it takes --mode {self.mode}; flying it")
             return
+        if int(av.capabilities) & CAP_FTP:
+            self._say("events", events.load(CAPABILITY_TIMEOUT_S))
+        else:
+            self._event("events", events.without_metadata("the vehicle does not claim MAVLink FTP"))
         version = flight_sw_version(int(av.flight_sw_version))
         self.result.vehicle = {"autopilot": st.autopilot, "capabilities": int(av.capabilities),
                                "flight_sw_version": version}

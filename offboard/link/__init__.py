@@ -124,6 +124,7 @@ class Link(Protocol):
 
     counters: LinkCounters
     name: str
+    events: Any        # offboard.link.vehicle_events.VehicleEvents: the vehicle's EVENTs in words
 
     def connect(self, timeout_s: float) -> VehicleStatus:
         """Open the connection, start our heartbeat, wait for the vehicle's HEARTBEAT.

@@ -28,6 +28,7 @@ from .encode import SETPOINT_MSG_IDS, NotFiniteSetpoint, encode_setpoint
 from .px4 import (CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND, CMD_SET_MESSAGE_INTERVAL,
                   FORCE_ARM_MAGIC, MAIN_OFFBOARD, MAV_COMP_ID_ONBOARD_COMPUTER, Px4Mode)
 from .transport import Commander, Transport
+from .vehicle_events import VehicleEvents
 
 # MAVSDK result names -> the MAV_RESULT they stand for (None: no answer). MAVSDK folds a
 # temporary rejection into "denied"/"busy", so both count as temporary and are retried.
@@ -103,6 +104,7 @@ class MavsdkLink:
         self.source_system = source_system
         self.assembler = StateAssembler()
         self.commander = Commander(self.transport)
+        self.events = VehicleEvents(self.transport, self.commander)   # EVENT messages in words
         self.transport.handlers.append(self._on_message)
         self._mavsdk = None
         self._system = None

@@ -28,6 +28,20 @@
       <field type="int32_t" name="mission_end" units="s">Estimated time for completing the current mission, or -1.</field>
       <field type="int32_t" name="commanded_action" units="s">Estimated time for completing the current commanded action, or -1.</field>
     </message>
+    <message id="395" name="COMPONENT_INFORMATION">
+      <description>Component information message (deprecated for COMPONENT_METADATA, still sent).</description>
+      <field type="uint32_t" name="time_boot_ms" units="ms">Timestamp (time since system boot).</field>
+      <field type="uint32_t" name="general_metadata_file_crc">CRC32 of the general metadata file.</field>
+      <field type="char[100]" name="general_metadata_uri">MAVLink FTP URI for the general metadata file (COMP_METADATA_TYPE_GENERAL).</field>
+      <field type="uint32_t" name="peripherals_metadata_file_crc">CRC32 of peripherals metadata file.</field>
+      <field type="char[100]" name="peripherals_metadata_uri">(Optional) MAVLink FTP URI for the peripherals metadata file.</field>
+    </message>
+    <message id="397" name="COMPONENT_METADATA">
+      <description>Where the component's general metadata file is (MAVLink FTP URI).</description>
+      <field type="uint32_t" name="time_boot_ms" units="ms">Timestamp (time since system boot).</field>
+      <field type="uint32_t" name="file_crc">CRC32 of the general metadata file.</field>
+      <field type="char[100]" name="uri">MAVLink FTP URI for the general metadata file (COMP_METADATA_TYPE_GENERAL).</field>
+    </message>
     <message id="410" name="EVENT">
       <description>Event message (the events protocol): id and arguments, text from the component's event metadata.</description>
       <field type="uint8_t" name="destination_component">Component ID</field>

@@ -21,6 +21,7 @@ from .px4 import (CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND,
                   CMD_SET_MESSAGE_INTERVAL, FORCE_ARM_MAGIC, HOLD, LAND, SET_MODE_FINAL_ACK_S,
                   MODE_FLAG_CUSTOM_MODE_ENABLED, Px4Mode)
 from .transport import ACK_TIMEOUT_S, Commander, Transport
+from .vehicle_events import VehicleEvents
 
 STREAMS = (("ATTITUDE_QUATERNION", mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, None),
            ("LOCAL_POSITION_NED", mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, None),
@@ -40,6 +41,7 @@ class PymavlinkLink:
         self.arrivals = ArrivalClock()
         self.assembler = StateAssembler()
         self.commander = Commander(self.transport)
+        self.events = VehicleEvents(self.transport, self.commander)   # EVENT messages in words
         self.transport.handlers.append(self._on_message)
         # The two state messages skip pymavlink's generic parser (offboard.link.fastpath).
         self.transport.set_fast_handlers({31: self._on_attitude_quaternion, 32: self._on_local_position})

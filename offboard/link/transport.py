@@ -35,6 +35,8 @@ _FAST_DONE = object()
 # While a caller pumps the socket itself (Transport.pump, from the loop's wait_fresh), the receive
 # thread stands aside until this long after the last pump (s).
 PUMP_HOLD_S = 0.1
+# What the vehicle says about itself when asked (MAV_CMD_REQUEST_MESSAGE), kept as it comes.
+ABOUT_MESSAGES = frozenset({"AUTOPILOT_VERSION", "COMPONENT_METADATA", "COMPONENT_INFORMATION"})
 MAV_STATE_ACTIVE = 4
 
 
@@ -71,8 +73,9 @@ class Transport:
         self._last_hb_t = 0.0
         self._status_cache: tuple | None = None
         self._landed_state: int | None = None
-        self.autopilot_version = None          # the vehicle's AUTOPILOT_VERSION message, once heard
-        self._version_event = threading.Event()
+        # The newest of each message the vehicle sends about itself once, on request.
+        self._about: dict[str, object] = {}
+        self._about_cond = threading.Condition()
         self.event_handlers: list[Callable] = []   # called with each EVENT message from the vehicle
         self._last_text = ""
         self.heartbeat_enabled = True
@@ -406,9 +409,10 @@ class Transport:
             self._landed_state = int(msg.landed_state)
         elif t == "STATUSTEXT" and msg.get_srcSystem() == self.target_system:
             self._last_text = str(msg.text).rstrip("\x00")
-        elif t == "AUTOPILOT_VERSION" and self.from_vehicle(msg):
-            self.autopilot_version = msg
-            self._version_event.set()
+        elif t in ABOUT_MESSAGES and self.from_vehicle(msg):
+            with self._about_cond:
+                self._about[t] = msg
+                self._about_cond.notify_all()
         elif t == "EVENT" and self.from_vehicle(msg):
             for h in self.event_handlers:
                 h(msg)
@@ -417,10 +421,16 @@ class Transport:
         """What the vehicle said last in words (STATUSTEXT, or an EVENT put into words)."""
         self._last_text = text
 
-    def wait_autopilot_version(self, timeout_s: float):
-        """The vehicle's AUTOPILOT_VERSION once it has come (None after ``timeout_s``)."""
-        self._version_event.wait(timeout_s)
-        return self.autopilot_version
+    def about(self, msg_type: str):
+        """The vehicle's last message ``msg_type`` of :data:`ABOUT_MESSAGES` (None: none yet)."""
+        return self._about.get(msg_type)
+
+    def wait_about(self, msg_type: str, timeout_s: float):
+        """The vehicle's ``msg_type`` (one of :data:`ABOUT_MESSAGES`) once it has come, None after
+        ``timeout_s``."""
+        with self._about_cond:
+            self._about_cond.wait_for(lambda: msg_type in self._about, timeout_s)
+            return self._about.get(msg_type)
 
     def wait_heartbeat(self, timeout_s: float) -> VehicleStatus:
         if not self._hb_event.wait(timeout_s):
@@ -511,14 +521,19 @@ class Commander:
                     return None
                 self._ack_cond.wait(left)
 
-    def autopilot_version(self, timeout_s: float):
-        """Ask for the vehicle's AUTOPILOT_VERSION (MAV_CMD_REQUEST_MESSAGE) unless it came
+    def request_about(self, msg_type: str, msg_id: int, timeout_s: float):
+        """Ask for the vehicle's ``msg_type`` (MAV_CMD_REQUEST_MESSAGE ``msg_id``) unless it came
         already; the message, or None when none came within ``timeout_s``."""
         tr = self.transport
-        if tr.autopilot_version is None:
-            self.command_long(CMD_REQUEST_MESSAGE, (MSG_ID_AUTOPILOT_VERSION,), what="request AUTOPILOT_VERSION",
-                              retries=2, timeout_s=min(ACK_TIMEOUT_S, timeout_s))
-        return tr.wait_autopilot_version(timeout_s)
+        if tr.about(msg_type) is None:
+            res = self.command_long(CMD_REQUEST_MESSAGE, (msg_id,), what=f"request {msg_type}",
+                                    retries=2, timeout_s=min(ACK_TIMEOUT_S, timeout_s))
+            if res.result is not None and not res.ok:
+                return None
+        return tr.wait_about(msg_type, timeout_s)
+
+    def autopilot_version(self, timeout_s: float):
+        return self.request_about("AUTOPILOT_VERSION", MSG_ID_AUTOPILOT_VERSION, timeout_s)
 
     def _final_ack(self, command: int, window_s: float) -> int:
         """The last ACK of ``command`` heard within ``window_s`` of the first (lock held)."""
