@@ -43,14 +43,15 @@ from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat
 from .link import CommandResult, Link, LinkError, NoHeartbeatError
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
-from .link.px4 import ACK_TEMPORARILY_REJECTED, CAP_FTP, OFFBOARD, flight_sw_version, mode_refusal
+from .link.px4 import ACK_TEMPORARILY_REJECTED, CAP_FTP, LAND as LAND_MODE, OFFBOARD, flight_sw_version, mode_refusal
 from .loop import GarbageOffPath, LoopStats, Pacer
 from .state import AttitudeSetpoint, Setpoint
 from .trajectory import Reference
 
 # Ground contact during the landing, for this long on the vehicle's clock (s): the vehicle's land
-# detector says landed (EXTENDED_SYS_STATE), or the estimate is below this height above the start
-# point (m) and slower than TOUCHDOWN_SPEED_M_S, or the descent stalled: the reference is more
+# detector says landed (EXTENDED_SYS_STATE), or (a vehicle that reports no landed state) the
+# estimate is below this height above the start point (m) and slower than TOUCHDOWN_SPEED_M_S,
+# or the descent stalled: the reference is more
 # than STALL_BELOW_M below the estimate and the vehicle moves slower than STALL_SPEED_M_S
 # vertically (the ground holds it up; an estimate may read tenths of a metre high on the ground).
 TOUCHDOWN_HEIGHT_M = 0.08
@@ -62,6 +63,14 @@ STALL_SPEED_M_S = 0.1
 # detector agrees (EXTENDED_SYS_STATE landed_state ON_GROUND; a vehicle that does not report it:
 # IDLE_AFTER_TOUCHDOWN_S), then disarm, asked again every DISARM_RETRY_S while it says no, for
 # up to DISARM_TIMEOUT_S of wall time. Only --force-disarm overrides its refusal.
+# A vehicle with a land detector (it reports EXTENDED_SYS_STATE landed_state) lands by its own
+# rules: offboard descends to this height above the start point (m, by the estimate), then hands
+# the last metres to the vehicle's AUTO.LAND and sends nothing more; the vehicle's land detector
+# decides the touchdown. PX4's estimate can read tenths of a metre off near the ground (SIH truth),
+# and a controller that flies into the ground on it tips the vehicle. The handover is given
+# LAND_BY_VEHICLE_TIMEOUT_S (wall) to end on the ground; a refused handover lands under our control.
+LAND_HANDOVER_M = 1.0
+LAND_BY_VEHICLE_TIMEOUT_S = 40.0
 DISARM_RETRY_S = 1.0
 DISARM_TIMEOUT_S = 12.0
 LAND_DETECT_TIMEOUT_S = 6.0
@@ -427,6 +436,8 @@ class Flight:
         self._confirm_deadline = math.inf
         self._touch_t: float | None = None
         self._ref: Reference | None = None
+        self._vehicle_lands = False        # handed to the vehicle's AUTO.LAND: nothing is sent
+        self._handover: str | None = None  # None, "pending", "done", "refused"
         self._interrupted = False
         self._land_traj = None
         sq_err, n_err, max_err = 0.0, 0, 0.0
@@ -447,8 +458,10 @@ class Flight:
                     dt = min(max(t_v - last_tv, 0.0), 0.1)
                     last_tv = t_v
                     state = s.state
-                    airborne = self._phase in AIRBORNE
-                    if airborne:
+                    airborne = self._phase in AIRBORNE and not self._vehicle_lands
+                    if self._vehicle_lands:
+                        sp = None           # the vehicle lands by itself: nothing is sent
+                    elif airborne:
                         ref = self._reference(t_v)
                         self._ref = ref
                         try:
@@ -464,7 +477,8 @@ class Flight:
                         sp = idle_setpoint(self.mode, yaw)
                     t1 = time.perf_counter()
                     try:
-                        link.send_setpoint(sp, int(round(t_v * 1000)))
+                        if sp is not None:
+                            link.send_setpoint(sp, int(round(t_v * 1000)))
                     except NotFiniteSetpoint as e:
                         raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
                     except (LinkError, OSError) as e:
@@ -496,7 +510,7 @@ class Flight:
                             sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
                     else:
                         ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
-                        info = idle_info(ctl, sp)
+                        info = idle_info(ctl, sp if sp is not None else idle_setpoint(self.mode, state.euler_rad[2]))
                         if self._phase in (Phase.TOUCHDOWN, Phase.DISARM):
                             td = self.result.touchdown
                             td["max_tilt_deg"] = max(td.get("max_tilt_deg", 0.0),
@@ -623,7 +637,7 @@ class Flight:
                 end = self._trajectory.sample(self._trajectory.duration_s)
                 self._start_landing(end.position_ned_m, t_v)
             elif ph is Phase.LAND:
-                self._detect_touchdown(s, st, t_v)
+                self._landing(s, st, t_v, t)
             elif ph is Phase.TOUCHDOWN:
                 self._await_land_detector(st, t_v)
             elif ph is Phase.DISARM:
@@ -698,16 +712,70 @@ class Flight:
         if self._interrupted:
             raise _Stop(ExitReason.INTERRUPTED, "landed and disarmed after the interrupt")
 
+    def _landing(self, s: StateSample, st, t_v: float, t: float) -> None:
+        """LAND: our descent, then (a vehicle with a land detector) the handover to its AUTO.LAND
+        and its touchdown; or our own touchdown when there is no handover."""
+        if self._handover is None and self._hand_over_landing and t >= self._land_traj.duration_s:
+            self._handover = "pending"
+            self._submit(self.link.land, 2)
+            self._confirm_deadline = math.inf
+        elif self._handover == "pending":
+            res = self._done()
+            if res is not None:
+                if not res.ok and res.result is not None:
+                    self._own_landing(s, t_v, f"the vehicle refused AUTO.LAND ({res.describe()})")
+                    return
+                self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
+            if st.mode == LAND_MODE and st.armed:
+                self._handover, self._vehicle_lands = "done", True
+                self._handover_wall = time.monotonic()
+                self.result.touchdown["handover_height_m"] = float(self._home.position_ned_m[2] - s.state.position_ned_m[2])
+                self._say("land", f"handed the last {self.result.touchdown['handover_height_m']:.2f} m to the "
+                          "vehicle's AUTO.LAND; sending nothing more")
+            elif time.monotonic() > self._confirm_deadline:
+                self._own_landing(s, t_v, f"the HEARTBEAT never showed AUTO.LAND (it shows {st.mode.name})")
+        elif self._handover == "done":
+            if st.landed_state == LANDED_STATE_ON_GROUND or not st.armed:
+                self.result.touchdown.update({"by": "the vehicle's land detector (AUTO.LAND)",
+                                              "height_m": float(self._home.position_ned_m[2] - s.state.position_ned_m[2]),
+                                              "landed_state": st.landed_state})
+                self._say("touchdown", "touchdown (the vehicle's land detector)")
+                self._enter(Phase.TOUCHDOWN, t_v)
+            elif time.monotonic() - self._handover_wall > LAND_BY_VEHICLE_TIMEOUT_S:
+                raise _Stop(ExitReason.REFUSED, f"the vehicle's AUTO.LAND has not landed in {LAND_BY_VEHICLE_TIMEOUT_S:g} s "
+                            f"(landed_state {st.landed_state}); take over from the ground station")
+        else:
+            self._detect_touchdown(s, st, t_v)
+
+    def _own_landing(self, s: StateSample, t_v: float, why: str) -> None:
+        """The handover failed (``why``): land under our control from here into the ground."""
+        self._handover = "refused"
+        self._say("warning", f"{why}: landing under offboard's control")
+        ground = float(self._home.position_ned_m[2]) + LAND_BELOW_GROUND_M
+        self._land_traj = traj_mod.land(self._ref.position_ned_m, ground, self.fc.land_speed_m_s, self._ref.yaw_rad)
+        self._touch_t = None
+        self._enter(Phase.LAND, t_v)
+
     def _check_mode(self, st, ph: Phase) -> None:
         if ph in (Phase.TOUCHDOWN, Phase.DISARM):
             return      # the vehicle may disarm by itself once it detects the landing
+        if ph is Phase.LAND and self._handover in ("pending", "done") and st.mode in (LAND_MODE, OFFBOARD):
+            if st.armed or self._handover == "done":
+                return      # our handover to its AUTO.LAND (it disarms by itself once down)
         if st.mode != OFFBOARD or not st.armed:
             raise _Stop(ExitReason.MODE_LOST,
                         f"the vehicle is now in {st.mode.name}, {'armed' if st.armed else 'disarmed'} "
                         f"during {ph.value}; not fighting it: stopped commanding")
 
     def _start_landing(self, from_ned_m: np.ndarray, t_v: float, brake: Brake | None = None) -> None:
-        ground = float(self._home.position_ned_m[2]) + LAND_BELOW_GROUND_M
+        st = self.link.status()
+        # A vehicle with a land detector lands the last metres itself (see LAND_HANDOVER_M).
+        self._hand_over_landing = st is not None and st.landed_state is not None
+        ground = float(self._home.position_ned_m[2]) + (
+            -LAND_HANDOVER_M if self._hand_over_landing else LAND_BELOW_GROUND_M)
+        if self._hand_over_landing:      # never climb to hand over (NED: down is +z)
+            start = brake.sample(brake.duration_s).position_ned_m if brake is not None else from_ned_m
+            ground = max(ground, float(start[2]))
         yaw = float(self._trajectory.sample(0.0).yaw_rad)
         if brake is not None:
             stop = brake.sample(brake.duration_s).position_ned_m
@@ -724,7 +792,9 @@ class Flight:
         why = None
         if st.landed_state == LANDED_STATE_ON_GROUND:
             why = "the land detector"
-        elif height < TOUCHDOWN_HEIGHT_M and abs(vz) < TOUCHDOWN_SPEED_M_S:
+        elif st.landed_state is None and height < TOUCHDOWN_HEIGHT_M and abs(vz) < TOUCHDOWN_SPEED_M_S:
+            # Only a vehicle without a land detector report: PX4's estimate may read ground
+            # tenths of a metre up (SIH truth), and idling there drops it.
             why = "the estimate at the ground"
         elif float(self._ref.position_ned_m[2]) - z > STALL_BELOW_M and abs(vz) < STALL_SPEED_M_S:
             why = f"the descent stalled {height:.2f} m above the start by the estimate"

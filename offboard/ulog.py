@@ -5,9 +5,10 @@ reference asked for.
 Times are PX4's boot clock in seconds: the ULog's ``timestamp`` (µs) is the clock MAVLink's
 ``time_boot_ms`` carries, so a row of offboard's controller.csv (``t_s``) lines up with the log.
 Ground truth and the estimate have their own local origins: truth is moved into the estimate's
-frame (NED, m) before they are compared, horizontally by the two origins (``ref_lat``/``ref_lon``),
-vertically by the first sample of each (the vehicle on the ground at boot; the two ``ref_alt``
-differ by the datum, not by where the ground is).
+frame (NED, m) before they are compared, horizontally by the two origins (``ref_lat``/``ref_lon``).
+Vertically both origins are the ground where the vehicle booted (z = 0 there), so no shift: their
+``ref_alt`` differ by the altitude datum, not by where the ground is, and the estimate's own z at
+a later arming may already have drifted (that drift is what the truth is there to show).
 """
 from __future__ import annotations
 
@@ -64,7 +65,7 @@ def _track(d: dict, offset_ned_m=(0.0, 0.0, 0.0)) -> Track:
 def origin_offset_ned_m(from_ref: tuple[float, float, float], to_ref: tuple[float, float, float]) -> np.ndarray:
     """Where the origin ``from_ref`` (lat deg, lon deg, alt m) lies in the local frame of
     ``to_ref`` (NED, m): the small-distance equirectangular projection (origins metres apart);
-    down from the altitudes."""
+    down from the altitudes (read_px4_log keeps only the horizontal part)."""
     lat0 = math.radians(to_ref[0])
     dn = math.radians(from_ref[0] - to_ref[0]) * EARTH_RADIUS_M
     de = math.radians(from_ref[1] - to_ref[1]) * EARTH_RADIUS_M * math.cos(lat0)
@@ -88,7 +89,7 @@ def read_px4_log(path: str | Path) -> Px4Log:
     q = np.column_stack([att[f"q[{i}]"] for i in range(4)])
     land = u.get_dataset("vehicle_land_detected").data
     offset = origin_offset_ned_m(ref(g), ref(e))
-    offset[2] = float(e["z"][0] - g["z"][0])
+    offset[2] = 0.0
     return Px4Log(truth=_track(g, offset), estimate=_track(e),
                   attitude_t_s=att["timestamp"] / 1e6, truth_tilt_deg=tilt_deg_from_quat(q),
                   landed_t_s=land["timestamp"] / 1e6, landed=np.asarray(land["landed"]),

@@ -82,6 +82,7 @@ class LinkCounters:
     backend_resends_suppressed: int = 0   # MAVSDK's own 20 Hz re-sends we kept off the wire
     wrong_peer: int = 0              # good frames from another system/component than the vehicle, ignored
     wrong_address: int = 0           # UDP datagrams from another address while the vehicle talks, unparsed
+    vehicle_unparsed: int = 0        # the vehicle's datagrams dropped by the rate limit before it was known
     udp_filter_connects: int = 0     # times the socket was connected to the vehicle (kernel drops the rest)
     udp_filter_releases: int = 0     # times it was opened to everyone again (the vehicle went quiet)
     out_of_order: int = 0            # state older than the newest already taken (reordered, duplicated)

@@ -21,7 +21,10 @@ And one thing a flood needs: while the vehicle talks (a datagram from its addres
 the parser of the vehicle's frames. Before the vehicle is known, and once it has been quiet
 that long, datagrams are parsed again, at most :data:`PARSE_RATE_HZ` a second from each source
 address (a token bucket per address, the newest :data:`MAX_TRACKED_ADDRESSES` addresses), so a
-vehicle that comes back from elsewhere is found even while one sender floods the port.
+vehicle that comes back from elsewhere is found even while one sender floods the port. What the
+bucket drops before the vehicle is known is counted per address and settled once it is: the
+vehicle's own (PX4 streams faster than that after a flight that asked for 250 Hz, before its
+1 Hz HEARTBEAT names it) as ``vehicle_unparsed``, everyone else's as foreign (``wrong_address``).
 
 Dropping in Python still costs a ``recvfrom`` per datagram, and a sender on the same machine
 can outpace that: the socket buffer fills and the kernel drops the vehicle's datagrams with the
@@ -99,6 +102,7 @@ class DatagramFramer:
         self.foreign = 0
         self._buckets: OrderedDict[tuple, list[float]] = OrderedDict()
         self._hb_buckets: OrderedDict[tuple, list[float]] = OrderedDict()
+        self._pending: OrderedDict[tuple, int] = OrderedDict()   # dropped before the vehicle was known
         self.connected_to: tuple[str, int] | None = None   # kernel-filtered to this address
         self.connects = 0
         self._bound = conn.port.getsockname()
@@ -160,9 +164,12 @@ class DatagramFramer:
                     self._admit(self._buckets, addr, now, PARSE_RATE_HZ)
                     or (_is_heartbeat(data) and self._admit(self._hb_buckets, addr, now, HEARTBEAT_PARSE_RATE_HZ))):
                 break
-            self.foreign += 1
-            if self.on_foreign is not None:
-                self.on_foreign()
+            if self.vehicle_addr is None:
+                self._pending[addr] = self._pending.pop(addr, 0) + 1
+                if len(self._pending) > MAX_TRACKED_ADDRESSES:
+                    self._foreign(self._pending.popitem(last=False)[1])
+            else:
+                self._foreign(1)
         else:
             return b""
         self.addr = addr
@@ -185,11 +192,29 @@ class DatagramFramer:
             return True
         return False
 
+    def _foreign(self, n: int) -> None:
+        self.foreign += n
+        if self.on_foreign is not None:
+            for _ in range(n):
+                self.on_foreign()
+
+    def settle_pending(self, vehicle_addr: tuple | None) -> None:
+        """Datagrams dropped before the vehicle was known: ``vehicle_addr``'s were the vehicle's
+        (``vehicle_unparsed``), the rest were foreign."""
+        pending, self._pending = self._pending, OrderedDict()
+        own = pending.pop(vehicle_addr, 0) if vehicle_addr is not None else 0
+        if own and self.counters is not None:
+            self.counters.vehicle_unparsed += own
+        for n in pending.values():
+            self._foreign(n)
+
     def vehicle_seen(self) -> None:
         """The frame just parsed is from the vehicle: send to where it came from, and only there."""
         conn, addr = self.conn, self.addr
         if addr is None:
             return
+        if self._pending:
+            self.settle_pending(addr)
         if not conn.udp_server:          # udpout: we chose where to send; only remember who talks
             if addr != self.vehicle_addr:
                 self.vehicle_addr, self._vehicle_t = addr, time.monotonic()

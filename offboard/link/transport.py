@@ -311,7 +311,7 @@ class Transport:
             # message reads as system 0), so it says nothing about who sent it. Counted, logged,
             # never taken for another sender.
             self.counters.unknown += 1
-            key = f"rx.{msg.get_type()}"       # rx.UNKNOWN_<id>
+            key = f"unknown.{msg.get_type()[len('UNKNOWN_'):]}"      # unknown.<msg id>
             self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
             self._log_frame(msg.get_msgbuf())
             return
@@ -434,6 +434,8 @@ class Transport:
 
     def wait_heartbeat(self, timeout_s: float) -> VehicleStatus:
         if not self._hb_event.wait(timeout_s):
+            if self._framer is not None:
+                self._framer.settle_pending(None)     # nobody was the vehicle: all foreign
             who = (f"system {self.target_system}" if self.target_system is not None
                    else "any vehicle")
             raise NoHeartbeatError(
