@@ -355,7 +355,7 @@ class Flight:
         """An EVENT from the vehicle in words: console and event log (its protocol-level ones,
         such as the arming-check summaries, only to the log)."""
         line = f"vehicle {ev.level}: {ev.text}"
-        if ev.level in ("protocol", "debug", "disabled"):
+        if ev.level in ("protocol", "debug", "disabled") or ev.group in ("arming_check", "health"):
             self._event("vehicle", line)
         else:
             self._say("vehicle", line)
@@ -575,6 +575,9 @@ class Flight:
     def _refused(self, res: CommandResult, doing: str) -> None:
         st = self.link.status()
         said = f"; the vehicle said: {st.last_text!r}" if st and st.last_text else ""
+        checks = self.link.events.checks()
+        if checks:
+            said += f"; its checks: {'; '.join(checks)}"
         raise _Stop(ExitReason.REFUSED, f"{doing}: {res.describe()}{said}")
 
     def _advance(self, s: StateSample, st) -> None:

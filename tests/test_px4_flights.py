@@ -17,7 +17,7 @@ import pytest
 from pymavlink import mavutil
 
 from offboard.link import dialect  # noqa: F401  (PX4's messages decode)
-from offboard.link.px4 import FORCE_ARM_MAGIC, MAIN_OFFBOARD, Px4Mode
+from offboard.link.px4 import FORCE_ARM_MAGIC, MAIN_OFFBOARD, OFFBOARD, Px4Mode
 from offboard.ulog import read_px4_log, tracking_against_truth
 from waiting import until
 
@@ -88,6 +88,10 @@ def test_px4_rates_figure8_lands_and_disarms_by_px4s_rules(px4_sitl, tmp_path):
     assert p.returncode == 0, p.stderr
     check_landed_by_px4(result, log_dir, px4_sitl)
     assert result["vehicle"]["autopilot"] == 12
+    events = (log_dir / "events.csv").read_text()
+    assert "event texts from the vehicle over MAVLink FTP" in events            # the metadata PX4 serves
+    assert "vehicle info: Armed by external command" in events and "Landing detected" in events
+    assert "vehicle info: Armed by external command" in p.stderr
     rate = result["state_rate"]
     assert rate["received_hz"] > 0 and (rate["loop"] == "state" or rate["received_hz"] >= 0.9 * rate["asked_hz"])
 
@@ -109,6 +113,28 @@ def test_px4_thrust_torque_is_refused_before_arming(px4_sitl, tmp_path):
     assert "SET_ACTUATOR_CONTROL_TARGET" in result["detail"]
     assert not [c for c in commands_sent(log_dir) if c.command in (400, 176)]      # never armed, no mode
     assert result["counters"]["setpoints_sent"] == 0
+
+
+def test_px4_arming_refusal_reaches_us_in_words(px4_sitl):
+    # OFFBOARD is taken on the ground without setpoints, arming in it is not (no offboard signal).
+    from offboard.link import open_link
+    link = open_link("pymavlink", px4_sitl.connection)
+    texts = []
+    link.events.on_text = texts.append
+    try:
+        link.connect(15.0)
+        assert until(lambda: link.events._current_seq is not None, 10.0)
+        assert "over MAVLink FTP" in link.events.load(5.0)
+        assert link.set_mode(OFFBOARD, retries=2).ok
+        res = link.arm(True, retries=1)
+        assert not res.ok and res.result is not None
+        assert until(lambda: any(t.text.startswith("Arming denied") for t in texts), 5.0), texts
+        assert until(lambda: "error: No offboard signal" in link.events.checks(), 5.0), link.events.checks()
+        assert link.status().last_text.startswith("Arming denied")
+    finally:
+        link.close()
+    print(f"\nmeasured PX4 arming refusal: {[t.text for t in texts if t.level in ('critical', 'error')]}, "
+          f"checks {link.events.checks()}")
 
 
 def heartbeat_modes(sitl, seconds: float) -> list[Px4Mode]:

@@ -34,6 +34,7 @@ class EventText:
     text: str
     name: str = ""
     id: int = 0
+    group: str = ""        # the metadata's event group: "default", "arming_check", "health", ...
 
 
 class EventMetadata:
@@ -41,6 +42,7 @@ class EventMetadata:
 
     def __init__(self, doc: dict):
         self.events: dict[int, dict] = {}
+        self.groups: dict[int, str] = {}
         self.enums: dict[tuple[int, str], dict] = {}
         self.namespaces: dict[str, int] = {}
         for cid, comp in doc.get("components", {}).items():
@@ -48,9 +50,10 @@ class EventMetadata:
             self.namespaces[comp.get("namespace", "")] = c
             for name, enum in comp.get("enums", {}).items():
                 self.enums[(c, name)] = enum
-            for group in comp.get("event_groups", {}).values():
+            for gname, group in comp.get("event_groups", {}).items():
                 for sub, ev in group.get("events", {}).items():
                     self.events[(c << 24) | int(sub)] = ev
+                    self.groups[(c << 24) | int(sub)] = gname
 
     @classmethod
     def from_bytes(cls, data: bytes) -> "EventMetadata":
@@ -93,7 +96,7 @@ class EventMetadata:
                              id=int(event_id))
         values = self._values(int(event_id) >> 24, ev, bytes(arguments))
         return EventText(level, format_message(ev.get("message", ev.get("name", "")), values), ev.get("name", ""),
-                         int(event_id))
+                         int(event_id), self.groups.get(int(event_id), ""))
 
 
 def _enum_text(enum: dict, value: int) -> str:

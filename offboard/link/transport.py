@@ -76,7 +76,7 @@ class Transport:
         # The newest of each message the vehicle sends about itself once, on request.
         self._about: dict[str, object] = {}
         self._about_cond = threading.Condition()
-        self.event_handlers: list[Callable] = []   # called with each EVENT message from the vehicle
+        self.event_handlers: list[Callable] = []   # called with each EVENT / CURRENT_EVENT_SEQUENCE from the vehicle
         self._last_text = ""
         self.heartbeat_enabled = True
         # Signing and peer filtering (offboard.link.trust): refusals counted, reported <= 1/s.
@@ -413,7 +413,7 @@ class Transport:
             with self._about_cond:
                 self._about[t] = msg
                 self._about_cond.notify_all()
-        elif t == "EVENT" and self.from_vehicle(msg):
+        elif t in ("EVENT", "CURRENT_EVENT_SEQUENCE") and self.from_vehicle(msg):
             for h in self.event_handlers:
                 h(msg)
 

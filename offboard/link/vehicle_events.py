@@ -14,13 +14,21 @@ import lzma
 import threading
 from typing import Callable
 
+from .dialect import PX4_MESSAGES
 from .events import EventMetadata, EventText
 from .ftp import FtpClient, FtpError
 
+REQUEST_EVENT = PX4_MESSAGES[412]
 MSG_ID_COMPONENT_INFORMATION = 395
 MSG_ID_COMPONENT_METADATA = 397
 COMP_METADATA_TYPE_EVENTS = 4
 MAX_EARLY_EVENTS = 64
+# Events from before we connected asked again (REQUEST_EVENT) once the metadata is there: the
+# vehicle's last arming-check report among them (PX4 sends one only when a check changes).
+RECENT_EVENTS = 40
+# Event groups of PX4's arming-check and health reports: QGroundControl lists them in its
+# arming-check view, not as messages; here they go to the event log and into a refusal's reason.
+CHECK_GROUPS = frozenset({"arming_check", "health"})
 
 
 def _text(v) -> str:
@@ -49,9 +57,14 @@ class VehicleEvents:
         self._early: list = []
         self._lock = threading.Lock()
         self._seen: set[int] = set()       # sequences already told (PX4 may resend an event)
+        self._checks: dict[str, str] = {}  # the latest report of each arming/health check, name -> text
+        self._current_seq: int | None = None
         transport.event_handlers.append(self._on_event)
 
     def _on_event(self, msg) -> None:
+        if msg.get_type() == "CURRENT_EVENT_SEQUENCE":
+            self._current_seq = int(msg.sequence)
+            return
         with self._lock:
             if msg.sequence in self._seen:
                 return
@@ -65,10 +78,19 @@ class VehicleEvents:
     def _tell(self, msg) -> None:
         md = self.metadata or EventMetadata({})
         text = md.describe(int(msg.id), int(msg.log_levels), msg.arguments)
-        if text.level not in ("protocol", "debug", "disabled"):
+        if text.name == "commander_arming_check_summary":
+            self._checks.clear()               # a new round of checks follows
+        if text.group in CHECK_GROUPS:
+            self._checks[text.name] = f"{text.level}: {text.text}"
+        elif text.level not in ("protocol", "debug", "disabled"):
             self.tr.set_last_text(text.text)
         if self.on_text is not None:
             self.on_text(text)
+
+    def checks(self) -> list[str]:
+        """The vehicle's latest arming and health check reports that are warnings or worse."""
+        return [t for t in self._checks.values() if t.split(":")[0] in ("emergency", "alert", "critical", "error",
+                                                                         "warning")]
 
     def load(self, timeout_s: float) -> str:
         """Fetch the events metadata from the vehicle; what was loaded, or why not (a line)."""
@@ -94,7 +116,17 @@ class VehicleEvents:
             return f"no event texts from the vehicle ({e}): its EVENTs are shown by id"
         self.source = events_uri
         self._flush(md)
+        self._request_recent()
         return f"event texts from the vehicle over MAVLink FTP ({events_uri}, {len(md.events)} events)"
+
+    def _request_recent(self) -> None:
+        """Ask the vehicle to send again its last RECENT_EVENTS events (sequence numbers wrap at
+        2^16); it sends those it still holds, the rest it answers with RESPONSE_EVENT_ERROR."""
+        last = self._current_seq
+        if last is None:
+            return
+        self.tr.send(REQUEST_EVENT(self.tr.target_system or 1, self.tr.target_component or 1,
+                                   (last - RECENT_EVENTS) & 0xFFFF, last))
 
     def without_metadata(self, why: str) -> str:
         """No metadata will be fetched (``why``); EVENTs are shown by id."""
