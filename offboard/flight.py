@@ -65,8 +65,10 @@ STALL_SPEED_M_S = 0.1
 # up to DISARM_TIMEOUT_S of wall time. Only --force-disarm overrides its refusal.
 # A vehicle with a land detector (it reports EXTENDED_SYS_STATE landed_state) lands by its own
 # rules: offboard descends to this height above the start point (m, by the estimate), then hands
-# the last metres to the vehicle's AUTO.LAND and sends nothing more; the vehicle's land detector
-# decides the touchdown. PX4's estimate can read tenths of a metre off near the ground (SIH truth),
+# the last metres to the vehicle's AUTO.LAND; the vehicle's land detector decides the touchdown.
+# Meanwhile the hold setpoints at the handover point still stream: a flight stack in AUTO.LAND
+# ignores them, a lockstep simulator needs them as its clock, and should the vehicle leave
+# AUTO.LAND the flight stops (MODE_LOST) rather than fly them. PX4's estimate can read tenths of a metre off near the ground (SIH truth),
 # and a controller that flies into the ground on it tips the vehicle. The handover is given
 # LAND_BY_VEHICLE_TIMEOUT_S (wall) to end on the ground; a refused handover lands under our control.
 LAND_HANDOVER_M = 1.0
@@ -436,7 +438,6 @@ class Flight:
         self._confirm_deadline = math.inf
         self._touch_t: float | None = None
         self._ref: Reference | None = None
-        self._vehicle_lands = False        # handed to the vehicle's AUTO.LAND: nothing is sent
         self._handover: str | None = None  # None, "pending", "done", "refused"
         self._interrupted = False
         self._land_traj = None
@@ -458,10 +459,8 @@ class Flight:
                     dt = min(max(t_v - last_tv, 0.0), 0.1)
                     last_tv = t_v
                     state = s.state
-                    airborne = self._phase in AIRBORNE and not self._vehicle_lands
-                    if self._vehicle_lands:
-                        sp = None           # the vehicle lands by itself: nothing is sent
-                    elif airborne:
+                    airborne = self._phase in AIRBORNE
+                    if airborne:
                         ref = self._reference(t_v)
                         self._ref = ref
                         try:
@@ -477,8 +476,7 @@ class Flight:
                         sp = idle_setpoint(self.mode, yaw)
                     t1 = time.perf_counter()
                     try:
-                        if sp is not None:
-                            link.send_setpoint(sp, int(round(t_v * 1000)))
+                        link.send_setpoint(sp, int(round(t_v * 1000)))
                     except NotFiniteSetpoint as e:
                         raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
                     except (LinkError, OSError) as e:
@@ -510,7 +508,7 @@ class Flight:
                             sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
                     else:
                         ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
-                        info = idle_info(ctl, sp if sp is not None else idle_setpoint(self.mode, state.euler_rad[2]))
+                        info = idle_info(ctl, sp)
                         if self._phase in (Phase.TOUCHDOWN, Phase.DISARM):
                             td = self.result.touchdown
                             td["max_tilt_deg"] = max(td.get("max_tilt_deg", 0.0),
@@ -730,15 +728,15 @@ class Flight:
                     return
                 self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
             if st.mode == LAND_MODE and st.armed:
-                self._handover, self._vehicle_lands = "done", True
+                self._handover = "done"
                 self._handover_wall = time.monotonic()
                 self.result.touchdown["handover_height_m"] = float(self._home.position_ned_m[2] - s.state.position_ned_m[2])
                 self._say("land", f"handed the last {self.result.touchdown['handover_height_m']:.2f} m to the "
-                          "vehicle's AUTO.LAND; sending nothing more")
+                          "vehicle's AUTO.LAND")
             elif time.monotonic() > self._confirm_deadline:
                 self._own_landing(s, t_v, f"the HEARTBEAT never showed AUTO.LAND (it shows {st.mode.name})")
         elif self._handover == "done":
-            if st.landed_state == LANDED_STATE_ON_GROUND or not st.armed:
+            if st.landed_state == LANDED_STATE_ON_GROUND:
                 self.result.touchdown.update({"by": "the vehicle's land detector (AUTO.LAND)",
                                               "height_m": float(self._home.position_ned_m[2] - s.state.position_ned_m[2]),
                                               "landed_state": st.landed_state})
@@ -762,9 +760,9 @@ class Flight:
     def _check_mode(self, st, ph: Phase) -> None:
         if ph in (Phase.TOUCHDOWN, Phase.DISARM):
             return      # the vehicle may disarm by itself once it detects the landing
-        if ph is Phase.LAND and self._handover in ("pending", "done") and st.mode in (LAND_MODE, OFFBOARD):
-            if st.armed or self._handover == "done":
-                return      # our handover to its AUTO.LAND (it disarms by itself once down)
+        if ph is Phase.LAND and (self._handover == "pending" and st.mode in (LAND_MODE, OFFBOARD) and st.armed
+                                 or self._handover == "done" and st.mode == LAND_MODE):
+            return      # our handover to its AUTO.LAND
         if st.mode != OFFBOARD or not st.armed:
             raise _Stop(ExitReason.MODE_LOST,
                         f"the vehicle is now in {st.mode.name}, {'armed' if st.armed else 'disarmed'} "

@@ -124,3 +124,38 @@ def tracking_against_truth(log: Px4Log, flight_dir: str | Path, phase: str = "tr
             "estimate_rms_m": rms(est), "estimate_max_m": float(est.max()) if len(est) else math.nan,
             "truth_rms_m": rms(tru), "truth_max_m": float(tru.max()) if len(tru) else math.nan,
             "estimate_vs_truth_rms_m": rms(estimate_error_m(log, t))}
+
+
+def flight_figures(ulog_path: str | Path, flight_dir: str | Path) -> dict:
+    """Tracking against the estimate and the truth, and the true tilt after touchdown, of the
+    offboard flight in ``flight_dir`` (its result.json and controller.csv) flown into PX4's
+    ``ulog_path``."""
+    import json
+    result = json.loads((Path(flight_dir) / "result.json").read_text())
+    log = read_px4_log(ulog_path)
+    out = tracking_against_truth(log, flight_dir)
+    touchdown = [p["vehicle_time_s"] for p in result["phases"] if p["phase"] == "touchdown"]
+    out["exit_code"] = result["exit_code"]
+    out["truth_tilt_after_touchdown_deg"] = log.tilt_after(touchdown[0]) if touchdown else None
+    out["px4_messages"] = [m for _, m in log.messages if "[commander]" in m or "[navigator]" in m]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m offboard.ulog PX4_LOG.ulg FLIGHT_DIR``: one offboard flight against SIH's truth (JSON)."""
+    import argparse
+    import json
+    ap = argparse.ArgumentParser(prog="python -m offboard.ulog", description=main.__doc__)
+    ap.add_argument("ulog", help="PX4's ULog of the flight (WORKDIR/rootfs/log/DATE/TIME.ulg)")
+    ap.add_argument("flight_dir", help="offboard's log directory of the same flight (--log-dir)")
+    a = ap.parse_args(argv)
+    try:
+        print(json.dumps(flight_figures(a.ulog, a.flight_dir)))
+    except (OSError, KeyError, ValueError) as e:
+        print(f"python -m offboard.ulog: error: {e}")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
