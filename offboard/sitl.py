@@ -208,6 +208,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-i", type=int, default=None, help="instance number (default: a free one of 1..9)")
     a = ap.parse_args(argv)
     params = dict(kv.split("=", 1) for kv in a.p)
+
+    def on_sigterm(signum, frame):
+        # PX4 runs in its own session: without this a SIGTERM ends only this process and leaves
+        # PX4 running, its ports bound, its instance lost to everyone else.
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, on_sigterm)
     try:
         with SitlInstance(PX4, instance=a.i, params=params) as sitl:
             print(f"px4 instance {sitl.instance} ready: --connect {sitl.connection}  folder {sitl.workdir}", flush=True)

@@ -17,3 +17,37 @@ def test_px4_sitl_fixture_gives_a_ready_px4_on_its_own_ports(px4_sitl):
     proc = px4_sitl.proc
     px4_sitl.stop()
     assert proc.poll() is not None
+
+
+def test_python_m_offboard_sitl_stops_px4_on_sigterm(tmp_path):
+    """The wrapper's SIGTERM stops its PX4 too (PX4 runs in its own session: it would be left
+    running, its ports bound)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import pytest
+
+    from offboard.sitl import PX4, _udp_port_free, sitl_command, SitlUnavailable
+    from waiting import until
+    try:
+        sitl_command(PX4)
+    except SitlUnavailable as e:
+        if os.environ.get("CI"):
+            pytest.fail(str(e))
+        pytest.skip(str(e))
+    out = tmp_path / "out.txt"
+    with open(out, "w") as f:
+        proc = subprocess.Popen([sys.executable, "-m", "offboard.sitl"], stdout=f, stderr=subprocess.STDOUT)
+    try:
+        assert until(lambda: "ready" in out.read_text(), 90.0, every_s=0.2, give_up=lambda: proc.poll() is not None), \
+            out.read_text()
+        instance = int(out.read_text().split("instance ")[1].split()[0])
+        assert not _udp_port_free(PX4.bound_port_bases[0] + instance)     # PX4 holds its offboard port
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+        assert until(lambda: _udp_port_free(PX4.bound_port_bases[0] + instance), 15.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
