@@ -35,6 +35,8 @@ def tracking_line(rms_m, max_m, max_tilt_deg, latency_p50_ms, latency_p99_ms, de
 def result_line(result) -> str:
     """The summary of a :class:`offboard.flight.FlightResult` and why it ended."""
     t = result.timing
+    if not t.get("steps"):
+        return f"never airborne; {result.reason.text} (exit {result.exit_code})"
     line = tracking_line(result.track_rms_m, result.track_max_m, result.max_tilt_deg, t.get("latency_ms_p50"),
                          t.get("latency_ms_p99"), t.get("deadline_misses", 0), t.get("steps", 0))
     rate = result.state_rate
