@@ -10,7 +10,14 @@ Sequence (each step checks the COMMAND_ACK *and* what the next HEARTBEAT says):
 5. ``takeoff``: a smooth climb to the first reference, then ``settle_s`` there;
 6. ``track``: the trajectory, its time on the vehicle's clock (time_boot_ms), so lockstep and
    ``--speed N`` simulation fly the same path;
-7. ``land``: a smooth descent into the ground, ``touchdown`` (idle thrust), ``disarm``.
+7. ``land``: a smooth descent, the last metre handed to the vehicle's AUTO.LAND when it has a
+   land detector (else into the ground under our control); ``touchdown`` when its land detector
+   says so (idle thrust, no attitude commands); ``disarm``, asked, never forced unless
+   ``force_disarm`` (``--force-disarm``).
+
+Before the prestream the vehicle's AUTOPILOT_VERSION decides whether it takes the output mode
+(refused before arming if not), and its event metadata is fetched so its EVENTs reach the console
+in words; during the prestream the state rate that arrives is measured.
 
 Commands run on a worker thread so that the setpoint stream never pauses for an ACK.
 Setpoints are computed and sent only from a fresh state (see offboard.link.assembler): when the
