@@ -13,7 +13,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 from pymavlink import mavutil
 
 from offboard.link import dialect  # noqa: F401  (PX4's messages decode)
