@@ -179,6 +179,10 @@ class VehicleParams:
     gravity_m_s2: float = 9.80665
     motor_time_constant_s: float = 0.02
     rotors: tuple[Rotor, ...] = ()
+    # Linear drag (seed 000's external r and n): force -k v on the world velocity, torque -k omega
+    # on the body rates. Zero (the seed's drag-free model) when the file has no drag keys.
+    drag_linear_n_per_m_s: float = 0.0
+    drag_rotational_nm_per_rad_s: float = 0.0
 
     @property
     def hover_thrust_n(self) -> float:
@@ -197,6 +201,9 @@ class ControllerConfig:
 
     design: str = "lqr"
     rate_hz: float = 250.0
+    # The rates and attitude designs with integral action (LQI) on x, y, z (and psi for rates);
+    # the thrust-torque family has its own kind for that ("lqi").
+    integral: bool = False
     poles: Mapping[str, LoopSpec] = field(default_factory=dict)
     max_state: Mapping[str, float] = field(default_factory=dict)
     max_input: Mapping[str, float] = field(default_factory=dict)
@@ -234,12 +241,15 @@ VEHICLE_SCHEMA = {
     "geometry": Field("str", default="x", checks=(one_of(*GEOMETRIES, "custom"),)),
     "gravity": Field("float", default=9.80665, checks=(positive,)),
     "motor_time_constant": Field("float", default=0.02, checks=(non_negative,)),
+    "drag_linear": Field("float", default=0.0, checks=(non_negative,)),         # N/(m/s)
+    "drag_rotational": Field("float", default=0.0, checks=(non_negative,)),     # N m/(rad/s)
     "rotors": Field("any"),
 }
 
 CONTROLLER_SCHEMA = {
     "design": Field("str", default="lqr", checks=(one_of(*DESIGN_KINDS),)),
     "rate_hz": Field("float", default=250.0, checks=(in_range(1.0, MAX_RATE_HZ),)),
+    "integral": Field("bool", default=False),
     "poles": Field("table", default=None),
     "lqr": Field("table", default=None),
     "limits": Field("table", default=None),
@@ -294,7 +304,8 @@ def parse_vehicle(path: Path, table: Any) -> VehicleParams:
         mass_kg=v["mass"], inertia_kg_m2=v["inertia"], arm_length_m=v["arm_length"],
         torque_coefficient_m=v["torque_coefficient"], max_rotor_thrust_n=v["max_rotor_thrust"],
         geometry=v["geometry"], gravity_m_s2=v["gravity"],
-        motor_time_constant_s=v["motor_time_constant"], rotors=rotors)
+        motor_time_constant_s=v["motor_time_constant"], rotors=rotors,
+        drag_linear_n_per_m_s=v["drag_linear"], drag_rotational_nm_per_rad_s=v["drag_rotational"])
     n_rotors = len(rotors) if rotors else 4
     total = n_rotors * params.max_rotor_thrust_n
     if total <= params.hover_thrust_n:
@@ -319,7 +330,7 @@ def parse_controller(path: Path, table: Any) -> ControllerConfig:
         raise ConfigError(path, "controller.limits.min_thrust_frac",
                           f"must be below max_thrust_frac ({limits['max_thrust_frac']})")
     return ControllerConfig(
-        design=c["design"], rate_hz=c["rate_hz"], poles=poles,
+        design=c["design"], rate_hz=c["rate_hz"], integral=c["integral"], poles=poles,
         max_state=check_number_map(path, "controller.lqr.max_state", lqr["max_state"], STATE_NAMES),
         max_input=check_number_map(path, "controller.lqr.max_input", lqr["max_input"], INPUT_NAMES),
         max_integral=check_number_map(path, "controller.lqr.max_integral", lqr["max_integral"],

@@ -6,9 +6,11 @@ Per step (``Controller.step``):
    (and the reference acceleration) are rotated into the heading frame of the *current* yaw, and
    the yaw error is wrapped to (-pi, pi], so the hover linearization holds at any heading: the
    design's x/y are heading-frame forward/right.
-2. Feedforward from the reference acceleration: ``a_ref - g e3 = -T/m b3`` gives the thrust
-   ``T_ff`` and the tilt (phi_ref, theta_ref) the reference needs; its time derivative (from the
-   reference jerk and yaw rate) gives the body rates of the reference attitude. The attitude and
+2. Feedforward from the reference acceleration: ``a_ref - g e3 + (k_v/m) v_ref = -T/m b3`` gives
+   the thrust ``T_ff`` and the tilt (phi_ref, theta_ref) the reference needs (k_v: the vehicle's
+   linear drag, zero by default); its time derivative (from the reference jerk, acceleration and
+   yaw rate) gives the body rates of the reference attitude. In thrust-torque mode the
+   rotational drag k_w omega_ref is added to the torques. The attitude and
    rate errors are taken against those; the rates design sends those rates as its feedforward.
 3. u = u_trim + u_ff - K e (``u_trim + u_ff`` is the feedforward command).
 4. Limits (``ControllerConfig``): collective within [min, max]_thrust_frac of 4 u_max, body
@@ -17,7 +19,7 @@ Per step (``Controller.step``):
    yaw) and the wrench actually achievable is what is sent.
 5. Encoding to the wire setpoint of the mode, normalized per REFERENCE.md.
 
-Integral states (lqi) are the running integrals of (measured - reference) for x, y, z (world
+Integral states (lqi, and rates / attitude designed with integral action) are the running integrals of (measured - reference) for x, y, z (world
 frame, rotated into the heading frame when used) and psi; they stop while the command saturates
 (conditional integration) and are clamped.
 
@@ -139,7 +141,12 @@ class Controller:
 
         self.m = vehicle.mass_kg
         self.g = vehicle.gravity_m_s2
+        self.kv_m = vehicle.drag_linear_n_per_m_s / vehicle.mass_kg     # 1/s
+        self.kw = vehicle.drag_rotational_nm_per_rad_s
         self.max_collective_n = max_collective_n(vehicle)
+        # Newtons -> the wire's normalised thrust: the file's rotor curve (REFERENCE.md) until
+        # the flight stack's hover thrust is known (set_hover_thrust).
+        self.thrust_per_n = 1.0 / self.max_collective_n
         self.t_min_n = ccfg.min_thrust_frac * self.max_collective_n
         self.t_max_n = ccfg.max_thrust_frac * self.max_collective_n
         self.max_tilt_rad = math.radians(ccfg.max_tilt_deg)
@@ -156,7 +163,9 @@ class Controller:
         self._max_torques = tuple(float(x) for x in self.max_torques_n_m)
         self.max_position_error_m = self._position_error_limits()
         self.max_integral = self._integral_limits()
-        self._integral_bounds = tuple(self.max_integral.tolist())
+        # An integrator the design does not have stays at zero.
+        self._integral_bounds = tuple(lim if name in states else 0.0 for lim, name in
+                                      zip(self.max_integral.tolist(), ERROR_NAMES[12:]))
         self._last = None
 
     # --- precomputation -------------------------------------------------------------------------
@@ -198,6 +207,22 @@ class Controller:
         if k > 0:
             lim[3] = INTEGRAL_YAW_RAD / k
         return lim
+
+    def set_hover_thrust(self, hover_thrust: float) -> None:
+        """Map newtons to the wire's normalised thrust through the vehicle's hover point: the
+        normalised thrust ``hover_thrust`` (0..1, e.g. PX4's MPC_THR_HOVER or its hover-thrust
+        estimate) gives m g, linearly, as PX4's own position controller maps acceleration to
+        thrust. Replaces the file's rotor curve, which a real vehicle may not follow."""
+        if not (math.isfinite(hover_thrust) and 0.0 < hover_thrust < 1.0):
+            raise ValueError(f"hover thrust must be in (0, 1), got {hover_thrust}")
+        self.thrust_per_n = hover_thrust / (self.m * self.g)
+        if self.mode != "thrust-torque":     # the limits stay fractions of the wire's range
+            self.t_min_n = self.ccfg.min_thrust_frac / self.thrust_per_n
+            self.t_max_n = self.ccfg.max_thrust_frac / self.thrust_per_n
+
+    def thrust_n(self, normalised: float) -> float:
+        """The collective (N) a normalised wire thrust stands for (inverse of the mapping)."""
+        return normalised / self.thrust_per_n
 
     def reset(self) -> None:
         """Clear the integrators (call when the vehicle leaves the ground or the law takes over)."""
@@ -259,6 +284,9 @@ class Controller:
 
         # Feedforward: the thrust vector T b3 = m (g e3 - a_ref), seen in the heading frame.
         if self.feedforward:
+            # Drag: the thrust also pushes k_v v_ref against the air (a_eff = a_ref + k_v/m v_ref).
+            kv = self.kv_m
+            an, ae, ad = an + kv * vxr, ae + kv * vyr, ad + kv * vzr
             af, ar_ = c * an + s * ae, -s * an + c * ae
             vzf = self.g - ad
             t_ff = self.m * math.sqrt(af * af + ar_ * ar_ + vzf * vzf)
@@ -270,6 +298,9 @@ class Controller:
             jn, je, jd = (0.0, 0.0, 0.0) if jr is None else jr.tolist()
             if not math.isfinite(jn + je + jd):
                 raise ControllerError(f"non-finite reference jerk: {jr}")
+            if kv:
+                a0n, a0e, a0d = ref.accel_ned_m_s2.tolist()
+                jn, je, jd = jn + kv * a0n, je + kv * a0e, jd + kv * a0d
             daf = c * jn + s * je + yaw_rate_ref * ar_
             dar = -s * jn + c * je - yaw_rate_ref * af
             # Thrust direction (-af, -ar, vzf) and its derivative (-daf, -dar, -jd).
@@ -309,6 +340,11 @@ class Controller:
         elif self.mode == "attitude":
             u[1] += phi_ref
             u[2] += theta_ref
+        elif self.kw:
+            # thrust-torque: the torque that holds the reference rates against rotational drag
+            u[1] += self.kw * p_ref
+            u[2] += self.kw * q_ref
+            u[3] += self.kw * r_ref
         if not all(map(math.isfinite, u)):
             raise ControllerError(f"non-finite command {u} from error {e}")
 
@@ -371,7 +407,7 @@ class Controller:
             lim = self.max_rate_rad_s
             p, q, r = (min(max(v, -lim), lim) for v in u[1:])
             att_sat = p != u[1] or q != u[2] or r != u[3]
-            thrust = t / self.max_collective_n
+            thrust = t * self.thrust_per_n
             sp = RatesSetpoint(thrust, p, q, r)
             return (t, p, q, r), sp, (thrust, p, q, r), thrust_sat, att_sat
         # attitude: the tilt is commanded about the current heading; re-express it for the yaw
@@ -382,7 +418,7 @@ class Controller:
         att_sat = phi != u[1] or theta != u[2]
         phi_sp, theta_sp = retilt(phi, theta, psi - yaw_ref)
         quat = euler_to_quat(phi_sp, theta_sp, yaw_ref)
-        thrust = t / self.max_collective_n
+        thrust = t * self.thrust_per_n
         sp = AttitudeSetpoint(thrust, quat)
         return (t, phi, theta), sp, (thrust, float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])), thrust_sat, att_sat
 

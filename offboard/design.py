@@ -17,6 +17,14 @@ Kinds:
 - ``rates``: 9 states (no body rates), inputs collective thrust and body rates.
 - ``attitude``: 6 states (position, velocity), inputs thrust, roll and pitch (yaw follows the
   reference).
+
+``[controller] integral = true`` makes ``rates`` and ``attitude`` LQI designs: python-control's
+``lqr(A, B, Q, R, integral_action=C)`` augments the model with the integrals of C x (x, y, z,
+and psi for rates; the attitude design has no yaw state, the flight stack holds the yaw it is
+sent) and returns K over [x; int]. A standing force the model lacks (drag it gets wrong, a
+heavier vehicle, a rotor curve that is off, an estimate bias) then leaves no standing error.
+
+The vehicle's linear drag (``drag_linear``, ``drag_rotational``) is part of every model here.
 """
 from __future__ import annotations
 
@@ -199,14 +207,25 @@ def attitude_model(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
-def augment_integral(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Append the integrals of x, y, z, psi (d/dt int_i = state_i) to the 12-state model."""
+def integral_selector(states: tuple[str, ...]) -> tuple[np.ndarray, tuple[str, ...]]:
+    """C (k x n) picking the states that have an integrator (x, y, z, psi, those present), and the
+    integrator names: d/dt int = C x."""
+    names = [n for n in ("x", "y", "z", "psi") if n in states]
+    C = np.zeros((len(names), len(states)))
+    for row, name in enumerate(names):
+        C[row, states.index(name)] = 1.0
+    return C, tuple(INTEGRATOR_OF[n] for n in names)
+
+
+def augment_integral(A: np.ndarray, B: np.ndarray, states: tuple[str, ...] = STATE_ORDER
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Append the integrals of x, y, z, psi (those in ``states``; d/dt int_i = state_i): the
+    model python-control's ``lqr(..., integral_action=C)`` designs on."""
     n, m = A.shape[0], B.shape[1]
-    C = np.zeros((4, n))
-    for row, name in enumerate(("x", "y", "z", "psi")):
-        C[row, STATE_ORDER.index(name)] = 1.0
-    A_aug = np.block([[A, np.zeros((n, 4))], [C, np.zeros((4, 4))]])
-    B_aug = np.vstack([B, np.zeros((4, m))])
+    C, _ = integral_selector(states)
+    k = C.shape[0]
+    A_aug = np.block([[A, np.zeros((n, k))], [C, np.zeros((k, k))]])
+    B_aug = np.vstack([B, np.zeros((k, m))])
     return A_aug, B_aug
 
 
@@ -297,8 +316,11 @@ def _loop_family(kind: str) -> str:
 def _loops(kind: str, state_order, input_order, A, B, K, dt_s) -> dict[str, LoopReport]:
     out = {}
     for name, (states, inp) in LOOPS_BY_KIND[_loop_family(kind)].items():
-        if kind == "lqi" and name in ("lateral", "longitudinal", "vertical", "yaw"):
-            states = states + (INTEGRATOR_OF[states[0]],)
+        # A block whose output has an integrator in the design (lqi, rates and attitude with
+        # integral = true) holds that integrator too; the attitude loops of lqi do not.
+        integ = INTEGRATOR_OF.get(states[0])
+        if integ in state_order and name in ("lateral", "longitudinal", "vertical", "yaw"):
+            states = states + (integ,)
         out[name] = analyse_loop(name, states, inp, state_order, input_order, A, B, K, dt_s)
     return out
 
@@ -391,17 +413,28 @@ def design_lqr(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str = "lqr"
 
 
 def design_reduced(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str) -> Design:
-    """LQR on the rates (thrust + body rates) or attitude (thrust + roll, pitch) model."""
+    """LQR on the rates (thrust + body rates) or attitude (thrust + roll, pitch) model; LQI
+    (python-control's integral_action) when ``ccfg.integral``."""
     if kind == "rates":
         A, B = rates_model(vehicle)
         states, inputs = RATES_STATES, RATES_INPUTS
     else:
         A, B = attitude_model(vehicle)
         states, inputs = ATTITUDE_STATES, ATTITUDE_INPUTS
-    Q, R, spec = _lqr_weights(states, inputs, vehicle, ccfg)
-    K = _clean(control.lqr(A, B, Q, R)[0])
-    loops = _loops(kind, states, inputs, A, B, K, None)
-    return _finish(kind, states, inputs, vehicle, ccfg, A, B, K, None, loops, spec, A, B)
+    if not ccfg.integral:
+        Q, R, spec = _lqr_weights(states, inputs, vehicle, ccfg)
+        K = _clean(control.lqr(A, B, Q, R)[0])
+        loops = _loops(kind, states, inputs, A, B, K, None)
+        return _finish(kind, states, inputs, vehicle, ccfg, A, B, K, None, loops, spec, A, B)
+    C, integrators = integral_selector(states)
+    aug_states = tuple(states) + integrators
+    Q, R, spec = _lqr_weights(aug_states, inputs, vehicle, ccfg, integral=True)
+    K = _clean(control.lqr(A, B, Q, R, integral_action=C)[0])
+    # The augmented model python-control designed on, for the analysis and the poles.
+    A_aug, B_aug = augment_integral(A, B, tuple(states))
+    loops = _loops(kind, aug_states, inputs, A_aug, B_aug, K, None)
+    return _finish(kind, aug_states, inputs, vehicle, ccfg, A_aug, B_aug, K, None, loops,
+                   {**spec, "integral": True}, A_aug, B_aug)
 
 
 def _clean(K: np.ndarray) -> np.ndarray:

@@ -154,7 +154,7 @@ def idle_info(controller: Controller, sp: Setpoint) -> StepInfo:
     else:
         wire = tuple(float(getattr(sp, f)) for f in _wire_attrs(sp))
     cmd = np.zeros(len(controller.command_names))
-    cmd[0] = sp.thrust * controller.max_collective_n
+    cmd[0] = controller.thrust_n(sp.thrust)
     return StepInfo(error=np.zeros(len(controller.error_names)), command=cmd, command_unlimited=cmd.copy(),
                     setpoint=wire, thrust_ff_n=0.0, phi_ref_rad=0.0, theta_ref_rad=0.0,
                     thrust_saturated=False, attitude_saturated=False, error_clamped=False,

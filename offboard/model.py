@@ -4,6 +4,9 @@ State z (12): ``x y z  phi theta psi  vx vy vz  p q r`` (m, rad, m/s world NED, 
 Wrench input w (4): ``T Mx My Mz`` (collective thrust N along -body z, body torques N m FRD).
 Rotor input u (n): rotor thrusts in N, numbered by the geometry (REFERENCE.md).
 External force r and moment n (seed 000) are body-frame components (N, N m).
+Linear drag (the vehicle's ``drag_linear_n_per_m_s`` k_v and ``drag_rotational_nm_per_rad_s``
+k_w, zero by default) is one such r and n: r = -k_v R^T v (the world velocity seen in the body),
+n = -k_w omega, as PX4's SIH applies them.
 """
 from __future__ import annotations
 
@@ -152,6 +155,8 @@ class QuadModel:
         self.I_inv = np.diag(1.0 / np.asarray(vehicle.inertia_kg_m2))
         self.G = allocation_matrix(vehicle)
         self.mixer = Mixer.for_vehicle(vehicle)
+        self.kv = vehicle.drag_linear_n_per_m_s
+        self.kw = vehicle.drag_rotational_nm_per_rad_s
 
     @property
     def n_rotors(self) -> int:
@@ -166,7 +171,8 @@ class QuadModel:
 
     def f_wrench(self, z: np.ndarray, w: np.ndarray, r: np.ndarray | None = None,
                  n: np.ndarray | None = None) -> np.ndarray:
-        """dz/dt for state z, wrench w = [T, Mx, My, Mz], body force r and body moment n."""
+        """dz/dt for state z, wrench w = [T, Mx, My, Mz], body force r and body moment n (both in
+        addition to the vehicle's linear drag)."""
         phi, theta, psi = z[3], z[4], z[5]
         omega = z[RATE]
         R = euler_to_rot(phi, theta, psi)
@@ -179,8 +185,9 @@ class QuadModel:
         dz = np.empty(N_STATES)
         dz[POS] = z[VEL]
         dz[ATT] = euler_rates_matrix_inv(phi, theta) @ omega
-        dz[VEL] = np.array([0.0, 0.0, self.g]) + (R @ force_body) / self.m
-        dz[RATE] = self.I_inv @ (moment - np.cross(omega, self.I @ omega))
+        # Drag r = -k_v R^T v rotated back to the world is -k_v v.
+        dz[VEL] = np.array([0.0, 0.0, self.g]) + (R @ force_body - self.kv * z[VEL]) / self.m
+        dz[RATE] = self.I_inv @ (moment - self.kw * omega - np.cross(omega, self.I @ omega))
         return dz
 
     def f(self, z: np.ndarray, u: np.ndarray, r: np.ndarray | None = None,
@@ -195,12 +202,16 @@ class QuadModel:
 
         A = [[0, I6], [A22, 0]] with v_N' = -g theta, v_E' = +g phi; B = [[0], [B2]] with
         v_D' = -T/m and omega' = I^-1 M. The rotor-input B of (2.17) is B @ G.
+        With linear drag the velocity block gains -k_v/m I and the rate block -k_w I^-1 (hover:
+        v = omega = 0, so drag adds no other term); without drag this is the seed's A.
         """
         g, m = self.g, self.m
         A = np.zeros((N_STATES, N_STATES))
         A[0:6, 6:12] = np.eye(6)
         A[6, 4] = -g
         A[7, 3] = g
+        A[VEL, VEL] = -self.kv / m * np.eye(3)
+        A[RATE, RATE] = -self.kw * self.I_inv
         B = np.zeros((N_STATES, 4))
         B[8, 0] = -1.0 / m
         B[9:12, 1:4] = self.I_inv

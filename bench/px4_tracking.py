@@ -1,0 +1,354 @@
+"""Tracking on the real flight stack: PX4 SITL (SIH) flies the same figure-8 three ways, in one run.
+
+- ``px4``: PX4's own position controller, the path streamed as SET_POSITION_TARGET_LOCAL_NED with
+  position + velocity + acceleration at 50 Hz in OFFBOARD (what a MAVSDK user does);
+- ``rates``: ``offboard run --mode rates`` (the file's design: LQI with drag for sih_quadx);
+- ``attitude``: ``offboard run --mode attitude``.
+
+Each flight gets a fresh PX4 (``offboard.sitl.SitlInstance``; parameters with ``--param``, e.g.
+``--heavy`` = ``SIH_MASS=1.25 SIH_KDV=2.0``: 25 % heavier, twice the drag, the file unchanged).
+Track phase only (from the end of the take-off settle to the end of the trajectory's settle):
+RMS and max of |position - reference| against PX4's estimate (what any controller sees, from
+LOCAL_POSITION_NED) and against SIH's truth (``vehicle_local_position_groundtruth`` in the
+ULog, pyulog), and the max tilt. Median and spread over ``--runs`` flights per controller.
+
+    python -m bench.px4_tracking                 # 3 runs each, bench/results/px4_tracking.json
+    python -m bench.px4_tracking --heavy         # bench/results/px4_tracking_heavy.json
+    python -m bench.px4_tracking --smoke         # one short run each, writes nothing committed
+
+Needs ``OFFBOARD_PX4_SITL`` (the PX4 ``run-sih`` command).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import RESULTS_DIR, summarize, table, write_result
+from offboard import trajectory as traj_mod
+from offboard.config import load_config
+from offboard.envelope import FlightConfig
+from offboard.sitl import SitlInstance
+
+CONFIG = Path("configs/sih_quadx.toml")
+CONTROLLERS = ("px4", "rates", "attitude")
+HEAVY_PARAMS = {"SIH_MASS": 1.25, "SIH_KDV": 2.0}
+PX4_SETPOINT_HZ = 50.0
+# SET_POSITION_TARGET_LOCAL_NED type_mask: position, velocity, acceleration and yaw used; yaw
+# rate and force ignored (bits 11, 9 of MAV_FRAME_LOCAL_NED's mask).
+POS_VEL_ACC_YAW_MASK = 0b0000_1000_0000_0000
+PX4_MAIN_OFFBOARD, PX4_MAIN_AUTO, PX4_SUB_LAND = 6, 4, 6
+FLIGHT_TIMEOUT_S = 180.0
+
+
+# --- what one flight measured --------------------------------------------------------------------
+
+
+def track_metrics(t_s: np.ndarray, pos_ned_m: np.ndarray, ref_ned_m: np.ndarray) -> dict[str, float]:
+    """RMS and max (m) of the distance between ``pos_ned_m`` and ``ref_ned_m`` (rows, same times)."""
+    e = np.linalg.norm(pos_ned_m - ref_ned_m, axis=1)
+    return {"rms_m": float(np.sqrt(np.mean(e * e))), "max_m": float(e.max()), "n": int(e.size),
+            "duration_s": float(t_s[-1] - t_s[0]) if len(t_s) else 0.0}
+
+
+def ulog_topic(path: Path, topic: str) -> dict[str, np.ndarray]:
+    """One topic of a ULog as arrays: t_s (s since boot) and its fields."""
+    from pyulog import ULog
+
+    ulog = ULog(str(path), [topic])
+    data = ulog.get_dataset(topic).data
+    out = {k: np.asarray(v, dtype=float) for k, v in data.items()}
+    out["t_s"] = out["timestamp"] * 1e-6
+    return out
+
+
+def truth_at(ulog_path: Path, t_s: np.ndarray) -> np.ndarray:
+    """SIH's true position (NED m) at vehicle times ``t_s``, linearly interpolated.
+
+    The ground-truth topic is in the same local frame as the estimate (both origin at EKF2's
+    reference), so the difference is the estimate's error."""
+    gt = ulog_topic(ulog_path, "vehicle_local_position_groundtruth")
+    return np.column_stack([np.interp(t_s, gt["t_s"], gt[k]) for k in ("x", "y", "z")])
+
+
+def tilt_deg(phi: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip(np.cos(phi) * np.cos(theta), -1.0, 1.0)))
+
+
+# --- the offboard flights ----------------------------------------------------------------------
+
+
+def read_controller_csv(path: Path) -> dict[str, np.ndarray]:
+    """The track phase of offboard's controller.csv: t_s and the columns as float arrays."""
+    import csv
+
+    with path.open() as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "track"]
+    if not rows:
+        return {}
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0] if k != "phase"}
+
+
+def fly_offboard(mode: str, params: dict[str, float], config: Path = CONFIG) -> dict[str, Any]:
+    """One ``offboard run`` on a fresh PX4; its own figures and the truth from the ULog."""
+    with tempfile.TemporaryDirectory(prefix="px4-tracking-") as tmp, SitlInstance(params=params) as sitl:
+        log_dir = Path(tmp) / "log"
+        cmd = [sys.executable, "-m", "offboard", "run", "--config", str(config), "--connect", sitl.connection,
+               "--mode", mode, "--json", "--log-dir", str(log_dir)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=FLIGHT_TIMEOUT_S)
+        try:
+            res = json.loads(proc.stdout)
+        except json.JSONDecodeError:
+            return {"ok": False, "error": f"offboard run printed no JSON (exit {proc.returncode}): "
+                                          f"{proc.stderr.strip().splitlines()[-1:] }"}
+        track = read_controller_csv(log_dir / "controller.csv")
+        sitl.stop()
+        ulogs = sitl.ulogs()
+        out: dict[str, Any] = {"ok": bool(track), "reason": res.get("reason"), "exit_code": res.get("exit_code")}
+        if not track:
+            out["error"] = f"no track phase ({res.get('reason')}: {res.get('detail')})"
+            return out
+        t = track["t_s"]
+        pos = np.column_stack([track["x_m"], track["y_m"], track["z_m"]])
+        ref = np.column_stack([track["ref_x_m"], track["ref_y_m"], track["ref_z_m"]])
+        out["estimate"] = track_metrics(t, pos, ref)
+        out["max_tilt_deg"] = float(tilt_deg(track["phi_rad"], track["theta_rad"]).max())
+        out["state_rate_hz"] = float((len(t) - 1) / (t[-1] - t[0])) if len(t) > 1 else math.nan
+        if ulogs:
+            out["truth"] = track_metrics(t, truth_at(ulogs[-1], t), ref)
+            out["estimate_error_rms_m"] = float(np.sqrt(np.mean(np.sum((truth_at(ulogs[-1], t) - pos) ** 2, 1))))
+        return out
+
+
+# --- PX4's own position controller ------------------------------------------------------------
+
+
+def fly_px4_position(params: dict[str, float], fc: FlightConfig, trajectory_spec: str,
+                     trajectory_opts: dict[str, Any]) -> dict[str, Any]:
+    """PX4's position controller along the same take-off, settle, trajectory and settle, fed as a
+    MAVSDK user feeds it: SET_POSITION_TARGET_LOCAL_NED (position, velocity, acceleration, yaw) at
+    50 Hz in OFFBOARD. Error against LOCAL_POSITION_NED (the estimate) at each sample."""
+    from pymavlink import mavutil
+
+    with SitlInstance(params=params) as sitl:
+        m = mavutil.mavlink_connection(sitl.connection, source_system=255, source_component=191)
+        hb = m.wait_heartbeat(timeout=30)
+        if hb is None:
+            return {"ok": False, "error": "no HEARTBEAT"}
+        sysid = m.target_system
+        for msg_id in (mavutil.mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavutil.mavlink.MAVLINK_MSG_ID_ATTITUDE):
+            m.mav.command_long_send(sysid, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id,
+                                    1e6 / 100.0, 0, 0, 0, 0, 0)
+        lp = m.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=10)
+        if lp is None:
+            return {"ok": False, "error": "no LOCAL_POSITION_NED"}
+        home = np.array([lp.x, lp.y, lp.z])
+        att = m.recv_match(type="ATTITUDE", blocking=True, timeout=5)
+        yaw0 = float(att.yaw) if att is not None else 0.0
+        takeoff = traj_mod.takeoff(home, fc.takeoff_altitude_m, fc.takeoff_speed_m_s, yaw0)
+        path = traj_mod.load_trajectory(trajectory_spec, home, fc.takeoff_altitude_m, yaw_rad=yaw0,
+                                        **trajectory_opts)
+        t_track0 = takeoff.duration_s + fc.settle_s
+        t_end = t_track0 + path.duration_s + fc.settle_s
+
+        def ref_at(t: float):
+            return takeoff.sample(t) if t < t_track0 else path.sample(t - t_track0)
+
+        state = {"t0": None, "last_send": 0.0, "boot_s": lp.time_boot_ms * 1e-3}
+        rows, tilts = [], []
+        phi = theta = 0.0
+
+        def send(t_rel: float) -> None:
+            r = ref_at(max(t_rel, 0.0)) if state["t0"] is not None else traj_mod.Hover(home, yaw0, 1.0).sample(0)
+            p, v, a = r.position_ned_m, r.velocity_ned_m_s, r.accel_ned_m_s2
+            m.mav.set_position_target_local_ned_send(
+                int(state["boot_s"] * 1000) & 0xFFFFFFFF, sysid, 1, mavutil.mavlink.MAV_FRAME_LOCAL_NED,
+                POS_VEL_ACC_YAW_MASK, *p, *v, *a, r.yaw_rad, 0.0)
+
+        def pump(seconds: float, on_sample=None) -> None:
+            end = time.monotonic() + seconds
+            nonlocal phi, theta
+            while time.monotonic() < end:
+                now = time.monotonic()
+                if now - state["last_send"] >= 1.0 / PX4_SETPOINT_HZ:
+                    t_rel = state["boot_s"] - state["t0"] if state["t0"] is not None else 0.0
+                    send(t_rel)
+                    state["last_send"] = now
+                msg = m.recv_match(type=["LOCAL_POSITION_NED", "ATTITUDE"], blocking=True, timeout=0.005)
+                if msg is None:
+                    continue
+                state["boot_s"] = msg.time_boot_ms * 1e-3
+                if msg.get_type() == "ATTITUDE":
+                    phi, theta = msg.roll, msg.pitch
+                elif on_sample is not None:
+                    on_sample(msg)
+
+        pump(1.0)                                   # PX4 needs setpoints before OFFBOARD
+        m.mav.command_long_send(sysid, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_OFFBOARD, 0, 0, 0, 0, 0)
+        pump(0.5)
+        deadline = time.monotonic() + 20.0
+        armed = False
+        while time.monotonic() < deadline and not armed:
+            m.mav.command_long_send(sysid, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            pump(0.5)
+            hb = m.messages.get("HEARTBEAT")
+            armed = hb is not None and bool(hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        if not armed:
+            return {"ok": False, "error": "PX4 did not arm in OFFBOARD"}
+        state["t0"] = state["boot_s"]
+
+        def sample(msg) -> None:
+            t_rel = msg.time_boot_ms * 1e-3 - state["t0"]
+            if t_track0 <= t_rel <= t_end:
+                r = ref_at(t_rel)
+                rows.append((msg.time_boot_ms * 1e-3, msg.x, msg.y, msg.z, *r.position_ned_m))
+                tilts.append(tilt_deg(np.array(phi), np.array(theta)))
+
+        pump_deadline = time.monotonic() + FLIGHT_TIMEOUT_S
+        while (state["boot_s"] - state["t0"]) < t_end and time.monotonic() < pump_deadline:
+            pump(0.5, sample)
+        m.mav.command_long_send(sysid, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_AUTO, PX4_SUB_LAND, 0, 0, 0, 0)
+        m.close()
+        sitl.stop()
+        ulogs = sitl.ulogs()
+        if not rows:
+            return {"ok": False, "error": "no track samples"}
+        a = np.array(rows)
+        t, pos, ref = a[:, 0], a[:, 1:4], a[:, 4:7]
+        out = {"ok": True, "estimate": track_metrics(t, pos, ref), "max_tilt_deg": float(np.max(tilts)),
+               "state_rate_hz": float((len(t) - 1) / (t[-1] - t[0]))}
+        if ulogs:
+            truth = truth_at(ulogs[-1], t)
+            out["truth"] = track_metrics(t, truth, ref)
+            out["estimate_error_rms_m"] = float(np.sqrt(np.mean(np.sum((truth - pos) ** 2, 1))))
+        return out
+
+
+# --- the run ---------------------------------------------------------------------------------------
+
+
+def load_average() -> float:
+    return os.getloadavg()[0]
+
+
+def summarise_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    ok = [r for r in runs if r.get("ok")]
+    out: dict[str, Any] = {"runs": len(runs), "complete": len(ok)}
+    for key in ("estimate", "truth"):
+        for metric in ("rms_m", "max_m"):
+            vals = [r[key][metric] for r in ok if key in r]
+            if vals:
+                s = summarize(vals)
+                out[f"{key}_{metric}"] = {"median": s["p50"], "min": s["min"], "max": s["max"]}
+    tilts = [r["max_tilt_deg"] for r in ok]
+    if tilts:
+        out["max_tilt_deg"] = float(max(tilts))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--config", type=Path, default=CONFIG, help=f"vehicle file offboard flies (default {CONFIG})")
+    p.add_argument("--runs", type=int, default=3, help="flights per controller (default 3)")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS),
+                   help=f"comma-separated subset of {', '.join(CONTROLLERS)} (default all)")
+    p.add_argument("--heavy", action="store_true",
+                   help="PX4 with SIH_MASS=1.25 SIH_KDV=2.0 (25 %% heavier, twice the drag) against the same file")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="a PX4 parameter at boot")
+    p.add_argument("--smoke", action="store_true", help="one run each (about 3 minutes); writes no result file unless --out")
+    p.add_argument("--json", action="store_true", help="print the result JSON on stdout")
+    p.add_argument("--out", type=Path, default=None, help="result file (default bench/results/px4_tracking[_heavy].json)")
+    args = p.parse_args(argv)
+    if not os.environ.get("OFFBOARD_PX4_SITL"):
+        print("px4_tracking: OFFBOARD_PX4_SITL is not set (the PX4 run-sih command)", file=sys.stderr)
+        return 2
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    bad = [c for c in controllers if c not in CONTROLLERS]
+    if bad or args.runs < 1:
+        print(f"px4_tracking: --controllers takes {', '.join(CONTROLLERS)} (got {', '.join(bad)}); --runs >= 1",
+              file=sys.stderr)
+        return 2
+    params: dict[str, float] = dict(HEAVY_PARAMS) if args.heavy else {}
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        try:
+            params[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name:
+            print(f"px4_tracking: --param {item!r}: must be NAME=NUMBER", file=sys.stderr)
+            return 2
+    cfg = load_config(args.config)
+    fc = FlightConfig.from_config(cfg)
+    spec = fc.trajectory
+    opts = fc.options_for(spec)
+    runs = 1 if args.smoke else args.runs
+    results: dict[str, list[dict[str, Any]]] = {c: [] for c in controllers}
+    loads = []
+    for i in range(runs):
+        for c in controllers:       # interleaved, so a busy spell hits every controller alike
+            load = load_average()
+            t0 = time.monotonic()
+            if c == "px4":
+                r = fly_px4_position(params, fc, spec, opts)
+            else:
+                r = fly_offboard(c, params, args.config)
+            r["load_1min"] = load
+            r["wall_s"] = time.monotonic() - t0
+            loads.append(load)
+            results[c].append(r)
+            est = r.get("estimate", {}).get("rms_m")
+            print(f"px4_tracking: run {i + 1}/{runs} {c}: "
+                  + (f"RMS {est:.3f} m (estimate), truth {r.get('truth', {}).get('rms_m', math.nan):.3f} m, "
+                     f"tilt {r['max_tilt_deg']:.1f} deg" if r.get("ok") else f"FAILED: {r.get('error')}")
+                  + f", load {load:.1f}", file=sys.stderr, flush=True)
+    summary = {c: summarise_runs(results[c]) for c in controllers}
+    if "px4" in summary and summary["px4"].get("estimate_rms_m"):
+        px4_rms = summary["px4"]["estimate_rms_m"]["median"]
+        for c in controllers:
+            if c != "px4" and summary[c].get("estimate_rms_m"):
+                summary[c]["times_below_px4"] = px4_rms / summary[c]["estimate_rms_m"]["median"]
+    doc = {"config": str(args.config), "trajectory": spec, "trajectory_options": opts, "px4_params": params,
+           "runs_per_controller": runs, "load_1min": summarize(loads), "summary": summary, "flights": results}
+    rows = []
+    for c in controllers:
+        s = summary[c]
+        row = {"controller": c, "complete": f"{s['complete']}/{s['runs']}"}
+        for key in ("estimate_rms_m", "estimate_max_m", "truth_rms_m"):
+            if key in s:
+                row[key] = s[key]["median"]
+                row[key + "_spread"] = f"{s[key]['min']:.3f}-{s[key]['max']:.3f}"
+        row["max_tilt_deg"] = s.get("max_tilt_deg")
+        row["times_below_px4"] = s.get("times_below_px4")
+        rows.append(row)
+    print(table(rows, [("controller", "controller", "s"), ("complete", "ok", "s"),
+                       ("estimate_rms_m", "RMS est m", ".3f"), ("estimate_rms_m_spread", "range", "s"),
+                       ("estimate_max_m", "max est m", ".3f"), ("truth_rms_m", "RMS truth m", ".3f"),
+                       ("truth_rms_m_spread", "range", "s"), ("max_tilt_deg", "tilt deg", ".1f"),
+                       ("times_below_px4", "x below PX4", ".1f")]), file=sys.stderr)
+    if args.smoke:
+        out = args.out
+    else:
+        out = args.out or RESULTS_DIR / ("px4_tracking_heavy.json" if args.heavy else "px4_tracking.json")
+    if out is not None:
+        path = write_result("px4_tracking", doc, out)
+        print(f"px4_tracking: wrote {path}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(doc, allow_nan=False, default=float))
+    return 0 if all(s["complete"] == s["runs"] for s in summary.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
