@@ -204,6 +204,15 @@ class ControllerConfig:
     # The rates and attitude designs with integral action (LQI) on x, y, z (and psi for rates);
     # the thrust-torque family has its own kind for that ("lqi").
     integral: bool = False
+    # The flight stack's inner loop as a first-order lag (s) in the rates / attitude design: how
+    # long its measured body rates (attitude) take to follow a setpoint. 0: ideal (the seed's).
+    rate_lag_s: float = 0.0
+    attitude_lag_s: float = 0.0
+    # The estimate as fed back (offboard.estimate): the time constant (s) that takes the reported
+    # velocity's slow part from the position (0: off), and the position jump (m) that counts as
+    # an estimator reset.
+    velocity_bias_tau_s: float = 0.0
+    estimate_jump_m: float = 0.5
     poles: Mapping[str, LoopSpec] = field(default_factory=dict)
     max_state: Mapping[str, float] = field(default_factory=dict)
     max_input: Mapping[str, float] = field(default_factory=dict)
@@ -250,6 +259,10 @@ CONTROLLER_SCHEMA = {
     "design": Field("str", default="lqr", checks=(one_of(*DESIGN_KINDS),)),
     "rate_hz": Field("float", default=250.0, checks=(in_range(1.0, MAX_RATE_HZ),)),
     "integral": Field("bool", default=False),
+    "rate_lag_s": Field("float", default=0.0, checks=(in_range(0.0, 1.0),)),
+    "attitude_lag_s": Field("float", default=0.0, checks=(in_range(0.0, 1.0),)),
+    "velocity_bias_tau_s": Field("float", default=0.0, checks=(non_negative,)),
+    "estimate_jump_m": Field("float", default=0.5, checks=(positive,)),
     "poles": Field("table", default=None),
     "lqr": Field("table", default=None),
     "limits": Field("table", default=None),
@@ -330,7 +343,9 @@ def parse_controller(path: Path, table: Any) -> ControllerConfig:
         raise ConfigError(path, "controller.limits.min_thrust_frac",
                           f"must be below max_thrust_frac ({limits['max_thrust_frac']})")
     return ControllerConfig(
-        design=c["design"], rate_hz=c["rate_hz"], integral=c["integral"], poles=poles,
+        design=c["design"], rate_hz=c["rate_hz"], integral=c["integral"],
+        rate_lag_s=c["rate_lag_s"], attitude_lag_s=c["attitude_lag_s"],
+        velocity_bias_tau_s=c["velocity_bias_tau_s"], estimate_jump_m=c["estimate_jump_m"], poles=poles,
         max_state=check_number_map(path, "controller.lqr.max_state", lqr["max_state"], STATE_NAMES),
         max_input=check_number_map(path, "controller.lqr.max_input", lqr["max_input"], INPUT_NAMES),
         max_integral=check_number_map(path, "controller.lqr.max_integral", lqr["max_integral"],

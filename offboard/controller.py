@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import ControllerConfig, VehicleParams
+from .estimate import EstimateConditioner
 from .frames import euler_to_quat, quat_to_euler
 from .model import Mixer, allocation_matrix, max_collective_n, max_torques
 from .state import AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint, VehicleState
@@ -143,6 +144,7 @@ class Controller:
         self.g = vehicle.gravity_m_s2
         self.kv_m = vehicle.drag_linear_n_per_m_s / vehicle.mass_kg     # 1/s
         self.kw = vehicle.drag_rotational_nm_per_rad_s
+        self.attitude_lag_s = ccfg.attitude_lag_s if "phi" in states else 0.0
         self.max_collective_n = max_collective_n(vehicle)
         # Newtons -> the wire's normalised thrust: the file's rotor curve (REFERENCE.md) until
         # the flight stack's hover thrust is known (set_hover_thrust).
@@ -155,6 +157,10 @@ class Controller:
         self.mixer = Mixer.for_vehicle(vehicle)
         self.G = allocation_matrix(vehicle)
 
+        self.conditioner = EstimateConditioner(ccfg.velocity_bias_tau_s, ccfg.estimate_jump_m)
+        # Where the estimate's frame has moved to since the flight began (sum of the resets):
+        # the reference moves with it.
+        self.ref_offset_m = [0.0, 0.0, 0.0]
         self._idx = tuple(ERROR_NAMES.index(s) for s in states)
         self._integral = [0.0, 0.0, 0.0, 0.0]
         # The mixer and allocation as rows of floats for the step (see _mix).
@@ -178,6 +184,10 @@ class Controller:
         j = s.index(state)
         if self.mode == "attitude":
             row = self.command_names.index(tilt_state)
+            if tilt_state in s:
+                # The design models the attitude loop: it settles where tilt = tilt_sp, and the
+                # setpoint also feeds back the tilt: tilt (1 + K_tilt) = -K_state state.
+                return abs(K[row, j] / (1.0 + K[row, s.index(tilt_state)]))
             return abs(K[row, j])
         # The torque (or rate) loop settles where its input is zero: the tilt error balances the
         # position error through the gains of the input that drives that tilt.
@@ -225,8 +235,10 @@ class Controller:
         return normalised / self.thrust_per_n
 
     def reset(self) -> None:
-        """Clear the integrators (call when the vehicle leaves the ground or the law takes over)."""
+        """Clear the integrators and the estimate's history (call when the vehicle leaves the
+        ground or the law takes over)."""
         self._integral = [0.0, 0.0, 0.0, 0.0]
+        self.conditioner.reset()
 
     @property
     def integral(self) -> np.ndarray:
@@ -267,6 +279,14 @@ class Controller:
             raise ControllerError(f"attitude quaternion far from unit norm: {list(q)}")
         phi, theta, psi = quat_to_euler((qw, qx, qy, qz))
         c, s = math.cos(psi), math.sin(psi)
+        vx, vy, vz, jump = self.conditioner.update(x, y, z, vx, vy, vz, dt_s)
+        off = self.ref_offset_m
+        if jump is not None:
+            # An estimator reset: the vehicle did not move, its estimate did; so does the path.
+            off[0] += jump[0]
+            off[1] += jump[1]
+            off[2] += jump[2]
+        xr, yr, zr = xr + off[0], yr + off[1], zr + off[2]
 
         # World -> heading frame of the current yaw: (forward, right) = Rz(psi)^T (north, east).
         dxn, dyn = x - xr, y - yr
@@ -322,6 +342,7 @@ class Controller:
             r_ref = -sf * theta_rate + cf * ct * yaw_rate_ref
         else:
             t_ff, phi_ref, theta_ref = self.m * self.g, 0.0, 0.0
+            phi_rate = theta_rate = 0.0
             p_ref, q_ref, r_ref = 0.0, 0.0, yaw_rate_ref
 
         full = [ex, ey, ez, phi - phi_ref, theta - theta_ref, e_psi, evx, evy, evz,
@@ -338,8 +359,9 @@ class Controller:
             u[2] += q_ref
             u[3] += r_ref
         elif self.mode == "attitude":
-            u[1] += phi_ref
-            u[2] += theta_ref
+            # Lead through the flight stack's attitude lag: the setpoint runs ahead by lag x rate.
+            u[1] += phi_ref + self.attitude_lag_s * phi_rate
+            u[2] += theta_ref + self.attitude_lag_s * theta_rate
         elif self.kw:
             # thrust-torque: the torque that holds the reference rates against rotational drag
             u[1] += self.kw * p_ref

@@ -88,6 +88,11 @@ LOOPS_BY_KIND: dict[str, dict[str, tuple[tuple[str, ...], str]]] = {
         "longitudinal": (("x", "vx"), "theta"),
     },
 }
+# Inner-loop states a rates or attitude design carries when it models the flight stack's lag.
+INNER_STATES = {
+    "rates": {"roll": ("p",), "pitch": ("q",), "yaw": ("r",), "lateral": ("p",), "longitudinal": ("q",)},
+    "attitude": {"lateral": ("phi",), "longitudinal": ("theta",)},
+}
 # The integral design adds each axis' integrator to the blocks that hold its position.
 INTEGRATOR_OF = {"y": "int_y", "x": "int_x", "z": "int_z", "psi": "int_psi"}
 
@@ -181,30 +186,56 @@ def wrench_model(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
     return QuadModel(vehicle).hover_linearization()
 
 
-def rates_model(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
-    """9-state model (position, Euler angles, velocity) with inputs [T, p, q, r].
+def rates_model(vehicle: VehicleParams, lag_s: float = 0.0
+                ) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """Model with inputs [T, p, q, r] (collective thrust, body-rate setpoints), and its states.
 
-    At hover T^-1 = I, so the Euler rates are the commanded body rates; the flight stack's rate
-    loop is taken as ideal.
+    ``lag_s`` = 0: 9 states (position, Euler angles, velocity); at hover T^-1 = I, so the Euler
+    rates are the commanded body rates: the flight stack's rate loop is taken as ideal.
+    ``lag_s`` > 0: the flight stack's rate loop (its rate controller, mixer and motors) as a
+    first-order lag, d omega/dt = (omega_sp - omega) / lag_s, on all 12 states (the body rates are
+    measured). On PX4 SIH the measured rates trail the setpoints by about 0.08 s.
     """
     A12, B12 = wrench_model(vehicle)
-    A = A12[:9, :9].copy()
-    B = np.zeros((9, 4))
-    B[:, 0] = B12[:9, 0]
-    B[3:6, 1:4] = np.eye(3)
-    return A, B
+    if lag_s <= 0.0:
+        A = A12[:9, :9].copy()
+        B = np.zeros((9, 4))
+        B[:, 0] = B12[:9, 0]
+        B[3:6, 1:4] = np.eye(3)
+        return A, B, RATES_STATES
+    A = A12.copy()
+    A[9:12, 9:12] = -np.eye(3) / lag_s
+    B = np.zeros((12, 4))
+    B[:, 0] = B12[:, 0]
+    B[9:12, 1:4] = np.eye(3) / lag_s
+    return A, B, STATE_ORDER
 
 
-def attitude_model(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
-    """6-state model (position, velocity) with inputs [T, phi, theta] (ideal attitude loop)."""
+def attitude_model(vehicle: VehicleParams, lag_s: float = 0.0
+                   ) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """Model with inputs [T, phi, theta] (collective thrust, roll and pitch setpoints), and its states.
+
+    ``lag_s`` = 0: 6 states (position, velocity), the attitude loop taken as ideal. ``lag_s`` > 0:
+    the flight stack's attitude loop as a first-order lag d phi/dt = (phi_sp - phi) / lag_s (the
+    same for theta), with roll and pitch as states (measured).
+    """
     A12, B12 = wrench_model(vehicle)
     pos_vel = [0, 1, 2, 6, 7, 8]
-    A = A12[np.ix_(pos_vel, pos_vel)]
-    B = np.zeros((6, 3))
-    B[:, 0] = B12[pos_vel, 0]
-    B[:, 1] = A12[pos_vel, 3]      # v_E' = g phi
-    B[:, 2] = A12[pos_vel, 4]      # v_N' = -g theta
-    return A, B
+    if lag_s <= 0.0:
+        A = A12[np.ix_(pos_vel, pos_vel)]
+        B = np.zeros((6, 3))
+        B[:, 0] = B12[pos_vel, 0]
+        B[:, 1] = A12[pos_vel, 3]      # v_E' = g phi
+        B[:, 2] = A12[pos_vel, 4]      # v_N' = -g theta
+        return A, B, ATTITUDE_STATES
+    idx = [0, 1, 2, 3, 4, 6, 7, 8]     # x y z phi theta vx vy vz
+    A = A12[np.ix_(idx, idx)].copy()
+    A[3:5, :] = 0.0
+    A[3, 3] = A[4, 4] = -1.0 / lag_s
+    B = np.zeros((8, 3))
+    B[:, 0] = B12[idx, 0]
+    B[3, 1] = B[4, 2] = 1.0 / lag_s
+    return A, B, tuple(STATE_ORDER[i] for i in idx)
 
 
 def integral_selector(states: tuple[str, ...]) -> tuple[np.ndarray, tuple[str, ...]]:
@@ -321,6 +352,9 @@ def _loops(kind: str, state_order, input_order, A, B, K, dt_s) -> dict[str, Loop
         integ = INTEGRATOR_OF.get(states[0])
         if integ in state_order and name in ("lateral", "longitudinal", "vertical", "yaw"):
             states = states + (integ,)
+        # A design with the flight stack's inner loop as a lag holds that loop's states too.
+        states = states + tuple(s for s in INNER_STATES.get(_loop_family(kind), {}).get(name, ())
+                                if s in state_order and s not in states)
         out[name] = analyse_loop(name, states, inp, state_order, input_order, A, B, K, dt_s)
     return out
 
@@ -416,11 +450,11 @@ def design_reduced(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str) ->
     """LQR on the rates (thrust + body rates) or attitude (thrust + roll, pitch) model; LQI
     (python-control's integral_action) when ``ccfg.integral``."""
     if kind == "rates":
-        A, B = rates_model(vehicle)
-        states, inputs = RATES_STATES, RATES_INPUTS
+        A, B, states = rates_model(vehicle, ccfg.rate_lag_s)
+        inputs = RATES_INPUTS
     else:
-        A, B = attitude_model(vehicle)
-        states, inputs = ATTITUDE_STATES, ATTITUDE_INPUTS
+        A, B, states = attitude_model(vehicle, ccfg.attitude_lag_s)
+        inputs = ATTITUDE_INPUTS
     if not ccfg.integral:
         Q, R, spec = _lqr_weights(states, inputs, vehicle, ccfg)
         K = _clean(control.lqr(A, B, Q, R)[0])

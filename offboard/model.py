@@ -265,7 +265,11 @@ def controllability(A: np.ndarray, B: np.ndarray, names: tuple[str, ...] = STATE
     The lost directions span the left null space of the controllability matrix: no input moves
     the state along them (for sigma = 0, yaw and yaw rate).
     """
-    Wc = control.ctrb(A, B)
+    # Time-scaled (A/s, B/s: the same system on a clock s times faster) so that A^k B neither
+    # blows up nor vanishes for fast poles (an inner-loop lag of 0.08 s gives 1/0.08^11 in
+    # A^11 B); rank and lost directions do not change under time scaling.
+    scale_s = max(1.0, float(np.linalg.norm(A, 2)))
+    Wc = control.ctrb(A / scale_s, B / scale_s)
     U, s, _ = np.linalg.svd(Wc)
     scale = max(s[0], 1.0) if len(s) else 1.0
     rank = int(np.sum(s > tol * scale))
