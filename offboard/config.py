@@ -210,9 +210,9 @@ class ControllerConfig:
     attitude_lag_s: float = 0.0
     # The estimate as fed back (offboard.estimate): the time constant (s) that takes the reported
     # velocity's slow part from the position (0: off), and the position jump (m) that counts as
-    # an estimator reset.
+    # an estimator reset (0: off).
     velocity_bias_tau_s: float = 0.0
-    estimate_jump_m: float = 0.5
+    estimate_jump_m: float = 0.0
     poles: Mapping[str, LoopSpec] = field(default_factory=dict)
     max_state: Mapping[str, float] = field(default_factory=dict)
     max_input: Mapping[str, float] = field(default_factory=dict)
@@ -262,7 +262,7 @@ CONTROLLER_SCHEMA = {
     "rate_lag_s": Field("float", default=0.0, checks=(in_range(0.0, 1.0),)),
     "attitude_lag_s": Field("float", default=0.0, checks=(in_range(0.0, 1.0),)),
     "velocity_bias_tau_s": Field("float", default=0.0, checks=(non_negative,)),
-    "estimate_jump_m": Field("float", default=0.5, checks=(positive,)),
+    "estimate_jump_m": Field("float", default=0.0, checks=(non_negative,)),
     "poles": Field("table", default=None),
     "lqr": Field("table", default=None),
     "limits": Field("table", default=None),

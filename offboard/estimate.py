@@ -12,7 +12,8 @@ Two things seen on PX4 (SIH, EKF2) that a state-feedback law must not take at fa
 - Estimator resets: EKF2 re-anchors its position (a GPS jump, a new origin) and the reported
   position jumps while the vehicle did not move. A jump beyond ``jump_m`` from where the last
   position and velocity say the vehicle is now is taken as a reset, and returned, so the
-  controller shifts its reference with the estimate instead of kicking the vehicle back.
+  controller shifts its reference with the estimate instead of kicking the vehicle back
+  (``jump_m`` = 0: off, every jump is flown).
 
 Plain floats: this runs on the state-to-setpoint path.
 """
@@ -24,11 +25,11 @@ import math
 class EstimateConditioner:
     """Per-step velocity bias removal and reset detection on NED position/velocity (m, m/s)."""
 
-    def __init__(self, velocity_bias_tau_s: float = 0.0, jump_m: float = math.inf):
-        if not (velocity_bias_tau_s >= 0.0 and jump_m > 0.0):
-            raise ValueError(f"velocity_bias_tau_s must be >= 0 and jump_m > 0, got {velocity_bias_tau_s}, {jump_m}")
+    def __init__(self, velocity_bias_tau_s: float = 0.0, jump_m: float = 0.0):
+        if not (velocity_bias_tau_s >= 0.0 and jump_m >= 0.0):
+            raise ValueError(f"velocity_bias_tau_s and jump_m must be >= 0, got {velocity_bias_tau_s}, {jump_m}")
         self.tau_s = float(velocity_bias_tau_s)
-        self.jump_m = float(jump_m)
+        self.jump_m = float(jump_m) if jump_m > 0.0 else math.inf
         self.resets = 0
         self.reset()
 

@@ -66,7 +66,9 @@ def plant_params_from_vehicle(vehicle, **overrides) -> PlantParams:
     base = dict(mass_kg=vehicle.mass_kg, inertia_kg_m2=tuple(vehicle.inertia_kg_m2),
                 gravity_m_s2=vehicle.gravity_m_s2, alloc=alloc,
                 max_rotor_thrust_n=vehicle.max_rotor_thrust_n,
-                motor_time_constant_s=vehicle.motor_time_constant_s)
+                motor_time_constant_s=vehicle.motor_time_constant_s,
+                drag_linear_n_per_m_s=vehicle.drag_linear_n_per_m_s,
+                drag_rotational_nm_per_rad_s=vehicle.drag_rotational_nm_per_rad_s)
     base.update(overrides)
     return PlantParams(**base)
 

@@ -7,7 +7,7 @@ flat ground at PX4's default home. Example::
     mass_scale = 1.1                 # the real vehicle is 10 % heavier than the design says
     inertia_scale = [1.2, 1.2, 1.0]
     motor_scale = 0.95               # rotors give 95 % of the commanded thrust
-    drag_linear = 0.3                # N/(m/s)
+    drag_linear = 0.3                # N/(m/s); default: the vehicle's drag_linear
     wind = [2.0, 0.0, 0.0]           # m/s NED, blowing towards north
     gust_std = 0.5                   # m/s, 1 sigma per axis
     position_noise = 0.02            # m, 1 sigma, on the reported estimate
@@ -45,9 +45,9 @@ SIM_SCHEMA = {
     "inertia_scale": Field("vec3", default=(1.0, 1.0, 1.0), checks=(_all_positive,)),
     "motor_scale": Field("float", default=1.0, checks=(positive,)),
     "motor_time_constant": Field("float", default=None, checks=(non_negative,)),
-    "drag_linear": Field("float", default=0.0, checks=(non_negative,)),
+    "drag_linear": Field("float", default=None, checks=(non_negative,)),
     "drag_quadratic": Field("float", default=0.0, checks=(non_negative,)),
-    "drag_rotational": Field("float", default=0.0, checks=(non_negative,)),
+    "drag_rotational": Field("float", default=None, checks=(non_negative,)),
     "external_force": Field("vec3", default=(0.0, 0.0, 0.0)),
     "external_moment": Field("vec3", default=(0.0, 0.0, 0.0)),
     "wind": Field("vec3", default=(0.0, 0.0, 0.0)),
@@ -78,9 +78,9 @@ class SimConfig:
     inertia_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     motor_scale: float = 1.0
     motor_time_constant_s: float | None = None
-    drag_linear_n_per_m_s: float = 0.0
+    drag_linear_n_per_m_s: float | None = None          # None: the vehicle's
     drag_quadratic_n_per_m2_s2: float = 0.0
-    drag_rotational_nm_per_rad_s: float = 0.0
+    drag_rotational_nm_per_rad_s: float | None = None   # None: the vehicle's
     external_force_body_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
     external_moment_body_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -142,12 +142,15 @@ def plant_params(vehicle, sim: SimConfig):
     ix, iy, iz = vehicle.inertia_kg_m2
     sx, sy, sz = sim.inertia_scale
     tau = vehicle.motor_time_constant_s if sim.motor_time_constant_s is None else sim.motor_time_constant_s
+    kv = vehicle.drag_linear_n_per_m_s if sim.drag_linear_n_per_m_s is None else sim.drag_linear_n_per_m_s
+    kw = (vehicle.drag_rotational_nm_per_rad_s if sim.drag_rotational_nm_per_rad_s is None
+          else sim.drag_rotational_nm_per_rad_s)
     return plant_params_from_vehicle(
         vehicle, mass_kg=vehicle.mass_kg * sim.mass_scale, inertia_kg_m2=(ix * sx, iy * sy, iz * sz),
         motor_time_constant_s=tau, motor_scale=sim.motor_scale,
-        drag_linear_n_per_m_s=sim.drag_linear_n_per_m_s,
+        drag_linear_n_per_m_s=kv,
         drag_quadratic_n_per_m2_s2=sim.drag_quadratic_n_per_m2_s2,
-        drag_rotational_nm_per_rad_s=sim.drag_rotational_nm_per_rad_s,
+        drag_rotational_nm_per_rad_s=kw,
         external_force_body_n=sim.external_force_body_n,
         external_moment_body_nm=sim.external_moment_body_nm, wind_ned_m_s=sim.wind_ned_m_s,
         gust_std_m_s=sim.gust_std_m_s, gust_time_constant_s=sim.gust_time_constant_s,

@@ -63,12 +63,13 @@ def rigid_body_f(model: QuadModel, z: np.ndarray, w: np.ndarray, r: np.ndarray |
     d[4] = cf * q - sf * rr
     d[5] = (sf * q + cf * rr) / ct
     m = model.m
-    d[6] = (R[0, 0] * fx + R[0, 1] * fy + R[0, 2] * fz) / m
-    d[7] = (R[1, 0] * fx + R[1, 1] * fy + R[1, 2] * fz) / m
-    d[8] = model.g + (R[2, 0] * fx + R[2, 1] * fy + R[2, 2] * fz) / m
-    d[9] = (w[1] - (q * iz * rr - rr * iy * q)) / ix
-    d[10] = (w[2] - (rr * ix * p - p * iz * rr)) / iy
-    d[11] = (w[3] - (p * iy * q - q * ix * p)) / iz
+    kv, kw = model.vehicle.drag_linear_n_per_m_s, model.vehicle.drag_rotational_nm_per_rad_s
+    d[6] = (R[0, 0] * fx + R[0, 1] * fy + R[0, 2] * fz - kv * z[6]) / m
+    d[7] = (R[1, 0] * fx + R[1, 1] * fy + R[1, 2] * fz - kv * z[7]) / m
+    d[8] = model.g + (R[2, 0] * fx + R[2, 1] * fy + R[2, 2] * fz - kv * z[8]) / m
+    d[9] = (w[1] - kw * p - (q * iz * rr - rr * iy * q)) / ix
+    d[10] = (w[2] - kw * q - (rr * ix * p - p * iz * rr)) / iy
+    d[11] = (w[3] - kw * rr - (p * iy * q - q * ix * p)) / iz
     return d
 
 
@@ -96,6 +97,9 @@ def simulate(ctrl: Controller, traj: Trajectory, t_end_s: float, z0: np.ndarray,
     dt = 1.0 / rate_hz
     t_max, m_max = max_collective_n(v), max_torques(v)
     motor_a = 1.0 - math.exp(-dt / v.motor_time_constant_s) if v.motor_time_constant_s > 0 else 1.0
+    # The flight stack's inner loop: the lag the design models, else a fast ideal one.
+    rate_tau = ctrl.ccfg.rate_lag_s or INNER_TAU_S
+    att_tau = ctrl.ccfg.attitude_lag_s or INNER_TAU_S
     z = np.array(z0, dtype=float)
     w_act = model.hover_wrench()
     n = int(round(t_end_s * rate_hz))
@@ -121,7 +125,7 @@ def simulate(ctrl: Controller, traj: Trajectory, t_end_s: float, z0: np.ndarray,
 
             def f(zz):
                 d = rigid_body_f(model, zz, w, r)
-                d[9:12] = (rates - zz[9:12]) / INNER_TAU_S
+                d[9:12] = (rates - zz[9:12]) / rate_tau
                 return d
         else:
             target = np.array(quat_to_euler(sp.attitude_quat))
@@ -131,7 +135,7 @@ def simulate(ctrl: Controller, traj: Trajectory, t_end_s: float, z0: np.ndarray,
                 d = rigid_body_f(model, zz, w, r)
                 err = target - zz[3:6]
                 err[2] = wrap_pi(err[2])
-                d[3:6] = err / INNER_TAU_S
+                d[3:6] = err / att_tau
                 d[9:12] = 0.0
                 return d
         k1 = f(z)
@@ -143,7 +147,7 @@ def simulate(ctrl: Controller, traj: Trajectory, t_end_s: float, z0: np.ndarray,
         if isinstance(sp, AttitudeSetpoint):
             err = target - z[3:6]
             err[2] = wrap_pi(err[2])
-            z[9:12] = euler_rates_matrix(z[3], z[4]) @ (err / INNER_TAU_S)
+            z[9:12] = euler_rates_matrix(z[3], z[4]) @ (err / att_tau)
     return SimResult(ts, zs, refs, infos, sps)
 
 

@@ -66,14 +66,15 @@ def test_at_the_reference_in_hover_the_command_is_the_trim():
 def test_errors_are_in_the_heading_frame_of_the_current_yaw(yaw_deg):
     yaw = math.radians(yaw_deg)
     c = ctrl("lqr")
-    # 0.3 m north and 0.2 m east of the reference, moving 0.5 m/s north.
-    _, info = c.step(state(pos=(0.3, 0.2, -2.0), vel=(0.5, 0.0, 0.0), euler=(0.0, 0.0, yaw)),
+    # 0.15 m north and 0.1 m east of the reference (inside the position-error clamp of the
+    # file's tight PX4 tuning), moving 0.5 m/s north.
+    _, info = c.step(state(pos=(0.15, 0.1, -2.0), vel=(0.5, 0.0, 0.0), euler=(0.0, 0.0, yaw)),
                      ref(yaw=yaw), 0.004)
     e = dict(zip(info.error_names, info.error))
     fwd = np.array([math.cos(yaw), math.sin(yaw)])
     right = np.array([-math.sin(yaw), math.cos(yaw)])
-    assert e["x"] == pytest.approx(fwd @ [0.3, 0.2])
-    assert e["y"] == pytest.approx(right @ [0.3, 0.2])
+    assert e["x"] == pytest.approx(fwd @ [0.15, 0.1])
+    assert e["y"] == pytest.approx(right @ [0.15, 0.1])
     assert e["vx"] == pytest.approx(fwd @ [0.5, 0.0])
     assert e["vy"] == pytest.approx(right @ [0.5, 0.0])
     assert e["psi"] == pytest.approx(0.0, abs=1e-12)
@@ -140,9 +141,11 @@ def test_feedforward_tilt_is_limited():
 
 def test_rates_feedforward_carries_the_yaw_rate():
     c = ctrl("rates")
-    sp, _ = c.step(state(), ref(yaw_rate=0.4), 0.004)
+    # Turning at the reference rate (the file's design models the rate loop, so a rate error
+    # would add to the feedforward), the command is the feedforward.
+    sp, _ = c.step(state(rates=(0.0, 0.0, 0.4)), ref(yaw_rate=0.4), 0.004)
     assert sp.yaw_rate_rad_s == pytest.approx(0.4)
-    sp, _ = ctrl("rates", feedforward=False).step(state(), ref(yaw_rate=0.4), 0.004)
+    sp, _ = ctrl("rates", feedforward=False).step(state(rates=(0.0, 0.0, 0.4)), ref(yaw_rate=0.4), 0.004)
     assert sp.yaw_rate_rad_s == pytest.approx(0.0)
 
 
