@@ -362,8 +362,8 @@ class Controller:
             # Lead through the flight stack's attitude lag: the setpoint runs ahead by lag x rate.
             u[1] += phi_ref + self.attitude_lag_s * phi_rate
             u[2] += theta_ref + self.attitude_lag_s * theta_rate
-        elif self.kw:
-            # thrust-torque: the torque that holds the reference rates against rotational drag
+        elif self.mode == "thrust-torque" and self.kw and self.feedforward:
+            # the torque that holds the reference rates against rotational drag
             u[1] += self.kw * p_ref
             u[2] += self.kw * q_ref
             u[3] += self.kw * r_ref
