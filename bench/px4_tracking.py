@@ -3,7 +3,9 @@
 - ``px4``: PX4's own position controller, the path streamed as SET_POSITION_TARGET_LOCAL_NED with
   position + velocity + acceleration at 50 Hz in OFFBOARD (what a MAVSDK user does);
 - ``rates``: ``offboard run --mode rates`` (the file's design: LQI with drag for sih_quadx);
-- ``attitude``: ``offboard run --mode attitude``.
+- ``attitude``: ``offboard run --mode attitude``;
+- ``sim-rates``, ``sim-attitude``: the same two against ``sim_bridge`` (the file's ``[sim]``
+  table, real time): what our simulator predicts for PX4 (``sim_vs_px4`` in the result).
 
 Each flight gets a fresh PX4 (``offboard.sitl.SitlInstance``; parameters with ``--param``, e.g.
 ``--heavy`` = ``SIH_MASS=1.25 SIH_KDV=2.0``: 25 % heavier, twice the drag, the file unchanged).
@@ -40,7 +42,7 @@ from offboard.envelope import FlightConfig
 from offboard.sitl import SitlInstance
 
 CONFIG = Path("configs/sih_quadx.toml")
-CONTROLLERS = ("px4", "rates", "attitude")
+CONTROLLERS = ("px4", "rates", "attitude", "sim-rates", "sim-attitude")
 HEAVY_PARAMS = {"SIH_MASS": 1.25, "SIH_KDV": 2.0}
 PX4_SETPOINT_HZ = 50.0
 # SET_POSITION_TARGET_LOCAL_NED type_mask: position, velocity, acceleration and yaw used; yaw
@@ -98,35 +100,85 @@ def read_controller_csv(path: Path) -> dict[str, np.ndarray]:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0] if k != "phase"}
 
 
+def _offboard_run(mode: str, config: Path, connection: str, log_dir: Path) -> tuple[dict[str, Any], dict]:
+    """``offboard run --json`` against ``connection``: its JSON result and the track phase of its log."""
+    cmd = [sys.executable, "-m", "offboard", "run", "--config", str(config), "--connect", connection,
+           "--mode", mode, "--json", "--log-dir", str(log_dir)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=FLIGHT_TIMEOUT_S)
+    try:
+        res = json.loads(proc.stdout)
+    except json.JSONDecodeError:
+        res = {"reason": None, "detail": f"offboard run printed no JSON (exit {proc.returncode}): "
+                                         f"{proc.stderr.strip().splitlines()[-1:]}"}
+    csv_path = log_dir / "controller.csv"
+    return res, (read_controller_csv(csv_path) if csv_path.exists() else {})
+
+
+def _track_figures(res: dict[str, Any], track: dict) -> dict[str, Any]:
+    out: dict[str, Any] = {"ok": bool(track), "reason": res.get("reason"), "exit_code": res.get("exit_code")}
+    if not track:
+        out["error"] = f"no track phase ({res.get('reason')}: {res.get('detail')})"
+        return out
+    t = track["t_s"]
+    pos = np.column_stack([track["x_m"], track["y_m"], track["z_m"]])
+    ref = np.column_stack([track["ref_x_m"], track["ref_y_m"], track["ref_z_m"]])
+    out["estimate"] = track_metrics(t, pos, ref)
+    out["max_tilt_deg"] = float(tilt_deg(track["phi_rad"], track["theta_rad"]).max())
+    out["state_rate_hz"] = float((len(t) - 1) / (t[-1] - t[0])) if len(t) > 1 else math.nan
+    return out
+
+
 def fly_offboard(mode: str, params: dict[str, float], config: Path = CONFIG) -> dict[str, Any]:
     """One ``offboard run`` on a fresh PX4; its own figures and the truth from the ULog."""
     with tempfile.TemporaryDirectory(prefix="px4-tracking-") as tmp, SitlInstance(params=params) as sitl:
-        log_dir = Path(tmp) / "log"
-        cmd = [sys.executable, "-m", "offboard", "run", "--config", str(config), "--connect", sitl.connection,
-               "--mode", mode, "--json", "--log-dir", str(log_dir)]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=FLIGHT_TIMEOUT_S)
-        try:
-            res = json.loads(proc.stdout)
-        except json.JSONDecodeError:
-            return {"ok": False, "error": f"offboard run printed no JSON (exit {proc.returncode}): "
-                                          f"{proc.stderr.strip().splitlines()[-1:] }"}
-        track = read_controller_csv(log_dir / "controller.csv")
+        res, track = _offboard_run(mode, config, sitl.connection, Path(tmp) / "log")
         sitl.stop()
+        out = _track_figures(res, track)
         ulogs = sitl.ulogs()
-        out: dict[str, Any] = {"ok": bool(track), "reason": res.get("reason"), "exit_code": res.get("exit_code")}
-        if not track:
-            out["error"] = f"no track phase ({res.get('reason')}: {res.get('detail')})"
-            return out
-        t = track["t_s"]
-        pos = np.column_stack([track["x_m"], track["y_m"], track["z_m"]])
-        ref = np.column_stack([track["ref_x_m"], track["ref_y_m"], track["ref_z_m"]])
-        out["estimate"] = track_metrics(t, pos, ref)
-        out["max_tilt_deg"] = float(tilt_deg(track["phi_rad"], track["theta_rad"]).max())
-        out["state_rate_hz"] = float((len(t) - 1) / (t[-1] - t[0])) if len(t) > 1 else math.nan
-        if ulogs:
-            out["truth"] = track_metrics(t, truth_at(ulogs[-1], t), ref)
-            out["estimate_error_rms_m"] = float(np.sqrt(np.mean(np.sum((truth_at(ulogs[-1], t) - pos) ** 2, 1))))
+        if out["ok"] and ulogs:
+            t = track["t_s"]
+            pos = np.column_stack([track["x_m"], track["y_m"], track["z_m"]])
+            ref = np.column_stack([track["ref_x_m"], track["ref_y_m"], track["ref_z_m"]])
+            truth = truth_at(ulogs[-1], t)
+            out["truth"] = track_metrics(t, truth, ref)
+            out["estimate_error_rms_m"] = float(np.sqrt(np.mean(np.sum((truth - pos) ** 2, 1))))
         return out
+
+
+def sim_config_for(config: Path, params: dict[str, float], directory: Path) -> Path:
+    """The vehicle file sim_bridge flies: ``config`` itself, or a copy whose [sim] table applies
+    the PX4 parameters the bench changes (SIH_MASS, SIH_KDV) as sim_bridge deviations."""
+    if not params:
+        return config
+    import tomlkit
+
+    doc = tomlkit.parse(config.read_text(encoding="utf-8"))
+    sim = doc.setdefault("sim", tomlkit.table())
+    vehicle = doc["vehicle"]
+    if "SIH_MASS" in params:
+        sim["mass_scale"] = float(params["SIH_MASS"]) / float(vehicle["mass"])
+    if "SIH_KDV" in params:
+        sim["drag_linear"] = float(params["SIH_KDV"])
+    path = directory / config.name
+    path.write_text(tomlkit.dumps(doc), encoding="utf-8")
+    return path
+
+
+def fly_sim_bridge(mode: str, params: dict[str, float], config: Path = CONFIG, seed: int = 0) -> dict[str, Any]:
+    """The same ``offboard run`` against sim_bridge in real time (the file's [sim] table): what our
+    simulator predicts for PX4."""
+    from offboard.cli.demo import SimProcess, free_udp_port
+
+    with tempfile.TemporaryDirectory(prefix="sim-tracking-") as tmp:
+        port = free_udp_port()
+        cfg = sim_config_for(config, params, Path(tmp))
+        sim = SimProcess([sys.executable, "-m", "sim_bridge", "--config", str(cfg), "--seed", str(seed),
+                          "--mavlink", f"udpout:127.0.0.1:{port}"], Path(tmp) / "sim.log")
+        try:
+            res, track = _offboard_run(mode, cfg, f"udpin:127.0.0.1:{port}", Path(tmp) / "log")
+        finally:
+            sim.stop()
+        return _track_figures(res, track)
 
 
 # --- PX4's own position controller ------------------------------------------------------------
@@ -271,10 +323,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print the result JSON on stdout")
     p.add_argument("--out", type=Path, default=None, help="result file (default bench/results/px4_tracking[_heavy].json)")
     args = p.parse_args(argv)
-    if not os.environ.get("OFFBOARD_PX4_SITL"):
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    if any(not c.startswith("sim-") for c in controllers) and not os.environ.get("OFFBOARD_PX4_SITL"):
         print("px4_tracking: OFFBOARD_PX4_SITL is not set (the PX4 run-sih command)", file=sys.stderr)
         return 2
-    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     bad = [c for c in controllers if c not in CONTROLLERS]
     if bad or args.runs < 1:
         print(f"px4_tracking: --controllers takes {', '.join(CONTROLLERS)} (got {', '.join(bad)}); --runs >= 1",
@@ -303,6 +355,8 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.monotonic()
             if c == "px4":
                 r = fly_px4_position(params, fc, spec, opts)
+            elif c.startswith("sim-"):
+                r = fly_sim_bridge(c[4:], params, args.config, seed=i)
             else:
                 r = fly_offboard(c, params, args.config)
             r["load_1min"] = load
@@ -320,6 +374,10 @@ def main(argv: list[str] | None = None) -> int:
         for c in controllers:
             if c != "px4" and summary[c].get("estimate_rms_m"):
                 summary[c]["times_below_px4"] = px4_rms / summary[c]["estimate_rms_m"]["median"]
+    for c in ("rates", "attitude"):
+        sim, px4 = summary.get(f"sim-{c}", {}), summary.get(c, {})
+        if sim.get("estimate_rms_m") and px4.get("estimate_rms_m"):
+            summary[f"sim-{c}"]["sim_vs_px4"] = sim["estimate_rms_m"]["median"] / px4["estimate_rms_m"]["median"]
     doc = {"config": str(args.config), "trajectory": spec, "trajectory_options": opts, "px4_params": params,
            "runs_per_controller": runs, "load_1min": summarize(loads), "summary": summary, "flights": results}
     rows = []
@@ -332,12 +390,14 @@ def main(argv: list[str] | None = None) -> int:
                 row[key + "_spread"] = f"{s[key]['min']:.3f}-{s[key]['max']:.3f}"
         row["max_tilt_deg"] = s.get("max_tilt_deg")
         row["times_below_px4"] = s.get("times_below_px4")
+        row["sim_vs_px4"] = s.get("sim_vs_px4")
         rows.append(row)
     print(table(rows, [("controller", "controller", "s"), ("complete", "ok", "s"),
                        ("estimate_rms_m", "RMS est m", ".3f"), ("estimate_rms_m_spread", "range", "s"),
                        ("estimate_max_m", "max est m", ".3f"), ("truth_rms_m", "RMS truth m", ".3f"),
                        ("truth_rms_m_spread", "range", "s"), ("max_tilt_deg", "tilt deg", ".1f"),
-                       ("times_below_px4", "x below PX4", ".1f")]), file=sys.stderr)
+                       ("times_below_px4", "x below PX4", ".1f"), ("sim_vs_px4", "sim/PX4", ".2f")]),
+          file=sys.stderr)
     if args.smoke:
         out = args.out
     else:

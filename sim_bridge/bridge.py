@@ -382,7 +382,8 @@ class SimBridge:
         elif command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid = int(p[0]) if math.isfinite(p[0]) else -1
             if mid in self.builders and math.isfinite(p[1]):
-                ep.set_interval(mid, p[1])
+                # Like PX4, a rate above what the vehicle streams is accepted and not achieved.
+                ep.set_interval(mid, max(p[1], 1e6 / self.sim.max_stream_rate_hz) if p[1] > 0 else p[1])
                 self.streams_changed()
                 result = ACCEPTED
             else:

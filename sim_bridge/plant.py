@@ -359,7 +359,11 @@ class Plant:
 
 @dataclass(frozen=True)
 class EstimateParams:
-    """What the reported estimate adds to the truth: white noise (1 sigma), constant bias, delay."""
+    """What the reported estimate adds to the truth: white noise (1 sigma), constant bias, delay,
+    and slow drifts (second-order Gauss-Markov, 1 sigma, time constant) on the position and,
+    independently, on the velocity: PX4's EKF2 on SIH is off the truth by about 0.06-0.1 m and
+    0.1-0.2 m/s with correlation times of 1-1.5 s, and its velocity is not the derivative of its
+    position (ULog, vehicle_local_position against vehicle_local_position_groundtruth)."""
 
     position_noise_m: float = 0.0
     velocity_noise_m_s: float = 0.0
@@ -367,6 +371,9 @@ class EstimateParams:
     rate_noise_rad_s: float = 0.0
     position_bias_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     delay_s: float = 0.0
+    position_drift_m: float = 0.0
+    velocity_drift_m_s: float = 0.0
+    drift_time_constant_s: float = 1.0
 
 
 @dataclass
@@ -381,12 +388,34 @@ class Estimator:
 
     def __post_init__(self):
         self.rng = random.Random(self.seed + 0x5EED)
+        self.drift = [0.0] * 6          # position (m) and velocity (m/s) drifts, NED
+        self._drift_stage = [0.0] * 6   # the first lag of each drift
+        self._drift_t_s: float | None = None
 
     @property
     def noisy(self) -> bool:
         p = self.params
         return bool(p.position_noise_m or p.velocity_noise_m_s or p.attitude_noise_rad
-                    or p.rate_noise_rad_s or any(p.position_bias_m) or p.delay_s > 0.0)
+                    or p.rate_noise_rad_s or any(p.position_bias_m) or p.delay_s > 0.0
+                    or p.position_drift_m or p.velocity_drift_m_s)
+
+    def _advance_drift(self, t_s: float) -> None:
+        """Second-order Gauss-Markov step to ``t_s``: white noise through two first-order lags of
+        time constant tau (a = exp(-dt / tau)), scaled to 1 sigma. Smooth like an EKF's error:
+        PX4's per-sample change of its position error is below 1 mm, which a first-order
+        (random-walk-like) drift of the same sigma would exceed tenfold."""
+        p = self.params
+        last, self._drift_t_s = self._drift_t_s, t_s
+        if last is None or t_s <= last or not (p.position_drift_m or p.velocity_drift_m_s):
+            return
+        a = math.exp(-(t_s - last) / p.drift_time_constant_s)
+        # Two equal lags halve the variance of the first: the input is scaled by sqrt(2).
+        k = math.sqrt(2.0 * (1.0 - a * a))
+        d, stage, g = self.drift, self._drift_stage, self.rng.gauss
+        for i in range(6):
+            sigma = p.position_drift_m if i < 3 else p.velocity_drift_m_s
+            stage[i] = a * stage[i] + sigma * k * g(0.0, 1.0)
+            d[i] = a * d[i] + (1.0 - a) * stage[i]
 
     def update(self, truth: BodyState) -> BodyState:
         p = self.params
@@ -402,7 +431,10 @@ class Estimator:
             base = truth
         g = self.rng.gauss
         sp, sv, sa, sr = p.position_noise_m, p.velocity_noise_m_s, p.attitude_noise_rad, p.rate_noise_rad_s
+        self._advance_drift(truth.t_s)
+        dn, de, dd, dvn, dve, dvd = self.drift
         bx, by, bz = p.position_bias_m
+        bx, by, bz = bx + dn, by + de, bz + dd
         # A small random rotation for attitude noise: q_est = q (x) (1, d/2).
         dx, dy, dz = g(0.0, sa) / 2, g(0.0, sa) / 2, g(0.0, sa) / 2
         w, x, y, z = base.qw, base.qx, base.qy, base.qz
@@ -413,8 +445,8 @@ class Estimator:
         nq = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         est = BodyState(
             truth.t_s, base.north_m + bx + g(0.0, sp), base.east_m + by + g(0.0, sp),
-            base.down_m + bz + g(0.0, sp), base.vn_m_s + g(0.0, sv), base.ve_m_s + g(0.0, sv),
-            base.vd_m_s + g(0.0, sv), qw * nq, qx * nq, qy * nq, qz * nq,
+            base.down_m + bz + g(0.0, sp), base.vn_m_s + dvn + g(0.0, sv), base.ve_m_s + dve + g(0.0, sv),
+            base.vd_m_s + dvd + g(0.0, sv), qw * nq, qx * nq, qy * nq, qz * nq,
             base.p_rad_s + g(0.0, sr), base.q_rad_s + g(0.0, sr), base.r_rad_s + g(0.0, sr),
             base.acc_x_m_s2, base.acc_y_m_s2, base.acc_z_m_s2)
         self.latest = est

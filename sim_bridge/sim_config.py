@@ -11,6 +11,10 @@ flat ground at PX4's default home. Example::
     wind = [2.0, 0.0, 0.0]           # m/s NED, blowing towards north
     gust_std = 0.5                   # m/s, 1 sigma per axis
     position_noise = 0.02            # m, 1 sigma, on the reported estimate
+    position_drift = 0.08            # m, 1 sigma: slow estimate error (an EKF's, not white)
+    velocity_drift = 0.15            # m/s, 1 sigma, independent of the position's
+    drift_time_constant = 1.3        # s, of both drifts
+    max_stream_rate_hz = 125.0       # the most any stream is sent at, whatever is asked
     home = [47.397742, 8.545594, 488.0]   # lat deg, lon deg, alt m AMSL
     [sim.params]
     COM_OF_LOSS_T = 1.0
@@ -62,6 +66,10 @@ SIM_SCHEMA = {
     "attitude_noise": Field("float", default=0.0, checks=(non_negative,)),
     "rate_noise": Field("float", default=0.0, checks=(non_negative,)),
     "position_bias": Field("vec3", default=(0.0, 0.0, 0.0)),
+    "position_drift": Field("float", default=0.0, checks=(non_negative,)),
+    "velocity_drift": Field("float", default=0.0, checks=(non_negative,)),
+    "drift_time_constant": Field("float", default=1.0, checks=(positive,)),
+    "max_stream_rate_hz": Field("float", default=1000.0, checks=(in_range(1.0, 1000.0),)),
     "estimate_delay": Field("float", default=0.0, checks=(in_range(0.0, 1.0),)),
     "estimator_settle": Field("float", default=1.0, checks=(non_negative,)),
     "home": Field("floats", default=(47.397742, 8.545594, 488.0), checks=(_home,)),
@@ -95,6 +103,10 @@ class SimConfig:
     attitude_noise_rad: float = 0.0
     rate_noise_rad_s: float = 0.0
     position_bias_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_drift_m: float = 0.0
+    velocity_drift_m_s: float = 0.0
+    drift_time_constant_s: float = 1.0
+    max_stream_rate_hz: float = 1000.0
     estimate_delay_s: float = 0.0
     estimator_settle_s: float = 1.0
     home_lat_deg: float = 47.397742
@@ -131,6 +143,8 @@ def parse_sim_table(path: str | Path, table: Any) -> SimConfig:
         position_noise_m=t["position_noise"], velocity_noise_m_s=t["velocity_noise"],
         attitude_noise_rad=t["attitude_noise"], rate_noise_rad_s=t["rate_noise"],
         position_bias_m=t["position_bias"], estimate_delay_s=t["estimate_delay"],
+        position_drift_m=t["position_drift"], velocity_drift_m_s=t["velocity_drift"],
+        drift_time_constant_s=t["drift_time_constant"], max_stream_rate_hz=t["max_stream_rate_hz"],
         estimator_settle_s=t["estimator_settle"], home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt,
         battery_cells=t["battery_cells"], params=params)
 
@@ -163,4 +177,6 @@ def estimate_params(sim: SimConfig):
 
     return EstimateParams(position_noise_m=sim.position_noise_m, velocity_noise_m_s=sim.velocity_noise_m_s,
                           attitude_noise_rad=sim.attitude_noise_rad, rate_noise_rad_s=sim.rate_noise_rad_s,
-                          position_bias_m=sim.position_bias_m, delay_s=sim.estimate_delay_s)
+                          position_bias_m=sim.position_bias_m, delay_s=sim.estimate_delay_s,
+                          position_drift_m=sim.position_drift_m, velocity_drift_m_s=sim.velocity_drift_m_s,
+                          drift_time_constant_s=sim.drift_time_constant_s)
