@@ -100,7 +100,7 @@ def read_controller_csv(path: Path) -> dict[str, np.ndarray]:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0] if k != "phase"}
 
 
-def _offboard_run(mode: str, config: Path, connection: str, log_dir: Path) -> tuple[dict[str, Any], dict]:
+def offboard_run(mode: str, config: Path, connection: str, log_dir: Path) -> tuple[dict[str, Any], dict]:
     """``offboard run --json`` against ``connection``: its JSON result and the track phase of its log."""
     cmd = [sys.executable, "-m", "offboard", "run", "--config", str(config), "--connect", connection,
            "--mode", mode, "--json", "--log-dir", str(log_dir)]
@@ -114,7 +114,7 @@ def _offboard_run(mode: str, config: Path, connection: str, log_dir: Path) -> tu
     return res, (read_controller_csv(csv_path) if csv_path.exists() else {})
 
 
-def _track_figures(res: dict[str, Any], track: dict) -> dict[str, Any]:
+def track_figures(res: dict[str, Any], track: dict) -> dict[str, Any]:
     out: dict[str, Any] = {"ok": bool(track), "reason": res.get("reason"), "exit_code": res.get("exit_code")}
     if not track:
         out["error"] = f"no track phase ({res.get('reason')}: {res.get('detail')})"
@@ -131,9 +131,9 @@ def _track_figures(res: dict[str, Any], track: dict) -> dict[str, Any]:
 def fly_offboard(mode: str, params: dict[str, float], config: Path = CONFIG) -> dict[str, Any]:
     """One ``offboard run`` on a fresh PX4; its own figures and the truth from the ULog."""
     with tempfile.TemporaryDirectory(prefix="px4-tracking-") as tmp, SitlInstance(params=params) as sitl:
-        res, track = _offboard_run(mode, config, sitl.connection, Path(tmp) / "log")
+        res, track = offboard_run(mode, config, sitl.connection, Path(tmp) / "log")
         sitl.stop()
-        out = _track_figures(res, track)
+        out = track_figures(res, track)
         ulogs = sitl.ulogs()
         if out["ok"] and ulogs:
             t = track["t_s"]
@@ -175,10 +175,10 @@ def fly_sim_bridge(mode: str, params: dict[str, float], config: Path = CONFIG, s
         sim = SimProcess([sys.executable, "-m", "sim_bridge", "--config", str(cfg), "--seed", str(seed),
                           "--mavlink", f"udpout:127.0.0.1:{port}"], Path(tmp) / "sim.log")
         try:
-            res, track = _offboard_run(mode, cfg, f"udpin:127.0.0.1:{port}", Path(tmp) / "log")
+            res, track = offboard_run(mode, cfg, f"udpin:127.0.0.1:{port}", Path(tmp) / "log")
         finally:
             sim.stop()
-        return _track_figures(res, track)
+        return track_figures(res, track)
 
 
 # --- PX4's own position controller ------------------------------------------------------------
