@@ -213,6 +213,9 @@ class ControllerConfig:
     # an estimator reset (0: off).
     velocity_bias_tau_s: float = 0.0
     estimate_jump_m: float = 0.0
+    # Estimate the normalised hover thrust in flight (offboard.hover_thrust) and map newtons to
+    # the wire's thrust through it (rates and attitude modes).
+    hover_thrust_estimate: bool = False
     poles: Mapping[str, LoopSpec] = field(default_factory=dict)
     max_state: Mapping[str, float] = field(default_factory=dict)
     max_input: Mapping[str, float] = field(default_factory=dict)
@@ -263,6 +266,7 @@ CONTROLLER_SCHEMA = {
     "attitude_lag_s": Field("float", default=0.0, checks=(in_range(0.0, 1.0),)),
     "velocity_bias_tau_s": Field("float", default=0.0, checks=(non_negative,)),
     "estimate_jump_m": Field("float", default=0.0, checks=(non_negative,)),
+    "hover_thrust_estimate": Field("bool", default=False),
     "poles": Field("table", default=None),
     "lqr": Field("table", default=None),
     "limits": Field("table", default=None),
@@ -345,7 +349,8 @@ def parse_controller(path: Path, table: Any) -> ControllerConfig:
     return ControllerConfig(
         design=c["design"], rate_hz=c["rate_hz"], integral=c["integral"],
         rate_lag_s=c["rate_lag_s"], attitude_lag_s=c["attitude_lag_s"],
-        velocity_bias_tau_s=c["velocity_bias_tau_s"], estimate_jump_m=c["estimate_jump_m"], poles=poles,
+        velocity_bias_tau_s=c["velocity_bias_tau_s"], estimate_jump_m=c["estimate_jump_m"],
+        hover_thrust_estimate=c["hover_thrust_estimate"], poles=poles,
         max_state=check_number_map(path, "controller.lqr.max_state", lqr["max_state"], STATE_NAMES),
         max_input=check_number_map(path, "controller.lqr.max_input", lqr["max_input"], INPUT_NAMES),
         max_integral=check_number_map(path, "controller.lqr.max_integral", lqr["max_integral"],

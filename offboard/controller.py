@@ -35,6 +35,7 @@ import numpy as np
 
 from .config import ControllerConfig, VehicleParams
 from .estimate import EstimateConditioner
+from .hover_thrust import HoverThrustEstimator
 from .frames import euler_to_quat, quat_to_euler
 from .model import Mixer, allocation_matrix, max_collective_n, max_torques
 from .state import AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint, VehicleState
@@ -64,6 +65,8 @@ POSITION_TILT_SHARE = 0.7
 INTEGRAL_TILT_SHARE = 0.5
 INTEGRAL_THRUST_SHARE = 0.3         # of m g
 INTEGRAL_YAW_RAD = 0.5              # equivalent yaw error
+# The hover-thrust estimate learns only this far (m) above where the law took over.
+AIRBORNE_HEIGHT_M = 0.5
 # Relative difference at which a limited command counts as saturated.
 SAT_TOL = 1e-9
 
@@ -172,6 +175,12 @@ class Controller:
         # An integrator the design does not have stays at zero.
         self._integral_bounds = tuple(lim if name in states else 0.0 for lim, name in
                                       zip(self.max_integral.tolist(), ERROR_NAMES[12:]))
+        # The hover-thrust estimate (rates / attitude): it remaps newtons to the wire's thrust.
+        self.hover_estimator = None
+        if ccfg.hover_thrust_estimate and mode != "thrust-torque":
+            self.hover_estimator = HoverThrustEstimator(self.m * self.g * self.thrust_per_n, self.g, self.kv_m)
+        self._last_sent = None              # (thrust N, vertical part of the normalised thrust)
+        self._ground_down_m = None          # down (m) of the first state after reset()
         self._last = None
 
     # --- precomputation -------------------------------------------------------------------------
@@ -218,6 +227,19 @@ class Controller:
             lim[3] = INTEGRAL_YAW_RAD / k
         return lim
 
+    def _remap_thrust(self, hover_thrust: float) -> None:
+        """set_hover_thrust without a jump in what goes on the wire: the z integrator takes up the
+        difference (it was holding the mapping error the new hover thrust removes)."""
+        k1 = self.thrust_per_n
+        self.set_hover_thrust(hover_thrust)
+        k2 = self.thrust_per_n
+        if self._last_sent is None or "int_z" not in self.error_names or k1 == k2:
+            return
+        kiz = self.K[0, self.error_names.index("int_z")]
+        if kiz != 0.0:
+            # u0 = ... - kiz I_z must become (k1 / k2) u0 so that k2 u0' = k1 u0.
+            self._integral[2] -= (k1 / k2 - 1.0) * self._last_sent[0] / kiz
+
     def set_hover_thrust(self, hover_thrust: float) -> None:
         """Map newtons to the wire's normalised thrust through the vehicle's hover point: the
         normalised thrust ``hover_thrust`` (0..1, e.g. PX4's MPC_THR_HOVER or its hover-thrust
@@ -239,6 +261,8 @@ class Controller:
         ground or the law takes over)."""
         self._integral = [0.0, 0.0, 0.0, 0.0]
         self.conditioner.reset()
+        self._last_sent = None          # the hover-thrust estimate itself is kept: it is the vehicle's
+        self._ground_down_m = None
 
     @property
     def integral(self) -> np.ndarray:
@@ -279,6 +303,13 @@ class Controller:
             raise ControllerError(f"attitude quaternion far from unit norm: {list(q)}")
         phi, theta, psi = quat_to_euler((qw, qx, qy, qz))
         c, s = math.cos(psi), math.sin(psi)
+        if self.hover_estimator is not None:
+            if self._ground_down_m is None:
+                self._ground_down_m = z          # where the law took over: on the ground
+            # Only in the air (PX4 waits for its land detector): on the legs the thrust holds
+            # nothing up and the filter would learn a hover thrust of zero.
+            if self._last_sent is not None and dt_s > 0.0 and z < self._ground_down_m - AIRBORNE_HEIGHT_M:
+                self._remap_thrust(self.hover_estimator.update(self._last_sent[1], vz, dt_s))
         vx, vy, vz, jump = self.conditioner.update(x, y, z, vx, vy, vz, dt_s)
         off = self.ref_offset_m
         if jump is not None:
@@ -371,6 +402,8 @@ class Controller:
             raise ControllerError(f"non-finite command {u} from error {e}")
 
         command, setpoint, values, thrust_sat, att_sat = self._limit_and_encode(u, psi, yaw_ref)
+        if self.hover_estimator is not None:
+            self._last_sent = (command[0], values[0] * math.cos(phi) * math.cos(theta))
 
         integrating = False
         if self.has_integral and not (thrust_sat or att_sat) and dt_s > 0.0:

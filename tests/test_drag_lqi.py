@@ -162,3 +162,31 @@ def test_drag_feedforward_holds_a_steady_velocity():
     m, g = SIH.vehicle.mass_kg, SIH.vehicle.gravity_m_s2
     assert math.tan(-info.theta_ref_rad) == pytest.approx(2.0 / (m * g))
     assert info.thrust_ff_n == pytest.approx(math.hypot(2.0, m * g))
+
+
+def test_hover_thrust_estimator_finds_a_heavier_vehicles_hover():
+    """A vehicle 25 % heavier than its file hovers at 0.61, not the file's 0.49: the filter finds
+    it from the thrust sent and the vertical velocity (differenced, with EKF2-like jitter)."""
+    from offboard.hover_thrust import HoverThrustEstimator
+
+    g, h_true, dt = 9.80665, 0.613, 0.008
+    est = HoverThrustEstimator(0.49, g)
+    rng = np.random.default_rng(0)
+    vz = 0.0
+    for k in range(125 * 20):
+        t = h_true * (1.0 + 0.05 * math.sin(0.8 * k * dt))      # climbing and sinking a little
+        vz -= (g * t / h_true - g) * dt                            # NED: down positive
+        est.update(t, vz + rng.normal(0.0, 0.005), dt)
+    assert est.h == pytest.approx(h_true, abs=0.02) and est.fused > 1000
+
+
+def test_hover_thrust_remap_keeps_the_wire_thrust_continuous():
+    ccfg = dataclasses.replace(SIH.controller, hover_thrust_estimate=True)
+    ctl = Controller(design(SIH.vehicle, ccfg, "rates"), SIH.vehicle, ccfg, "rates")
+    ref = Reference(np.array([0.0, 0.0, -2.0]), np.zeros(3), np.zeros(3), 0.0)
+    sp0, _ = ctl.step(_state((0.0, 0.0, -2.0), (0.0, 0.0, 0.0)), ref, 0.008)
+    ctl._remap_thrust(0.6)
+    sp1, info = ctl.step(_state((0.0, 0.0, -2.0), (0.0, 0.0, 0.0)), ref, 0.0)
+    assert ctl.thrust_per_n * SIH.vehicle.hover_thrust_n == pytest.approx(0.6)
+    assert sp1.thrust == pytest.approx(sp0.thrust, abs=1e-9)      # the z integrator took the difference
+    assert info.integral[2] != 0.0
