@@ -65,8 +65,10 @@ POSITION_TILT_SHARE = 0.7
 INTEGRAL_TILT_SHARE = 0.5
 INTEGRAL_THRUST_SHARE = 0.3         # of m g
 INTEGRAL_YAW_RAD = 0.5              # equivalent yaw error
-# The hover-thrust estimate learns only this far (m) above where the law took over.
+# The hover-thrust estimate learns only this far (m) above the ground (Controller.reset).
 AIRBORNE_HEIGHT_M = 0.5
+# Below this height (m) above the ground the horizontal errors are not fed back (level lift-off).
+LIFTOFF_HEIGHT_M = 0.1
 # Relative difference at which a limited command counts as saturated.
 SAT_TOL = 1e-9
 
@@ -180,7 +182,8 @@ class Controller:
         if ccfg.hover_thrust_estimate and mode != "thrust-torque":
             self.hover_estimator = HoverThrustEstimator(self.m * self.g * self.thrust_per_n, self.g, self.kv_m)
         self._last_sent = None              # (thrust N, vertical part of the normalised thrust)
-        self._ground_down_m = None          # down (m) of the first state after reset()
+        self._ground_down_m = None          # down (m) of the ground, when the flight started there
+        self._ground_pending = False
         self._last = None
 
     # --- precomputation -------------------------------------------------------------------------
@@ -256,12 +259,18 @@ class Controller:
         """The collective (N) a normalised wire thrust stands for (inverse of the mapping)."""
         return normalised / self.thrust_per_n
 
-    def reset(self) -> None:
+    def reset(self, on_ground: bool = False) -> None:
         """Clear the integrators and the estimate's history (call when the vehicle leaves the
-        ground or the law takes over)."""
+        ground or the law takes over). ``on_ground``: the vehicle stands on the ground now; the
+        next state's height is the ground's. Below LIFTOFF_HEIGHT_M above it the horizontal
+        errors are not fed back (a level lift-off: a vehicle on its legs cannot move sideways,
+        and tilt commands from an estimate drifting on the ground tip it over, as a heavy
+        vehicle waiting for its thrust did on PX4), and the hover thrust is not learnt below
+        AIRBORNE_HEIGHT_M."""
         self._integral = [0.0, 0.0, 0.0, 0.0]
         self.conditioner.reset()
         self._last_sent = None          # the hover-thrust estimate itself is kept: it is the vehicle's
+        self._ground_pending = bool(on_ground)
         self._ground_down_m = None
 
     @property
@@ -303,12 +312,13 @@ class Controller:
             raise ControllerError(f"attitude quaternion far from unit norm: {list(q)}")
         phi, theta, psi = quat_to_euler((qw, qx, qy, qz))
         c, s = math.cos(psi), math.sin(psi)
+        if self._ground_pending:
+            self._ground_down_m, self._ground_pending = z, False
+        ground = self._ground_down_m
         if self.hover_estimator is not None:
-            if self._ground_down_m is None:
-                self._ground_down_m = z          # where the law took over: on the ground
             # Only in the air (PX4 waits for its land detector): on the legs the thrust holds
             # nothing up and the filter would learn a hover thrust of zero.
-            if self._last_sent is not None and dt_s > 0.0 and z < self._ground_down_m - AIRBORNE_HEIGHT_M:
+            if self._last_sent is not None and dt_s > 0.0 and (ground is None or z < ground - AIRBORNE_HEIGHT_M):
                 self._remap_thrust(self.hover_estimator.update(self._last_sent[1], vz, dt_s))
         vx, vy, vz, jump = self.conditioner.update(x, y, z, vx, vy, vz, dt_s)
         off = self.ref_offset_m
@@ -326,6 +336,9 @@ class Controller:
         evx, evy, evz = c * dvn + s * dve, -s * dvn + c * dve, vz - vzr
         e_psi = math.atan2(math.sin(psi - yaw_ref), math.cos(psi - yaw_ref))
 
+        lifting_off = ground is not None and z > ground - LIFTOFF_HEIGHT_M
+        if lifting_off:
+            ex = ey = evx = evy = 0.0
         clamped = False
         ex_max, ey_max = self.max_position_error_m
         if abs(ex) > ex_max:
@@ -408,6 +421,8 @@ class Controller:
         integrating = False
         if self.has_integral and not (thrust_sat or att_sat) and dt_s > 0.0:
             lim = self._integral_bounds
+            if lifting_off:
+                dxn = dyn = 0.0
             for i, de in enumerate((dxn, dyn, ez, e_psi)):
                 I[i] = min(max(I[i] + de * dt_s, -lim[i]), lim[i])
             integrating = True

@@ -532,7 +532,7 @@ class Flight:
             if self._confirm_deadline < math.inf:
                 if st.mode == OFFBOARD and st.armed:
                     self._say("mode", "in OFFBOARD, taking off")
-                    self.controller.reset()
+                    self.controller.reset(on_ground=True)
                     self._enter(Phase.TAKEOFF, t_v)
                 elif time.monotonic() > self._confirm_deadline and self._mode_resends < OFFBOARD_RESENDS:
                     # On a lossy link the command (or the switch) may not have arrived although

@@ -190,3 +190,17 @@ def test_hover_thrust_remap_keeps_the_wire_thrust_continuous():
     assert ctl.thrust_per_n * SIH.vehicle.hover_thrust_n == pytest.approx(0.6)
     assert sp1.thrust == pytest.approx(sp0.thrust, abs=1e-9)      # the z integrator took the difference
     assert info.integral[2] != 0.0
+
+
+def test_lift_off_is_level_whatever_the_estimate_says_sideways():
+    ctl = Controller(design(SIH.vehicle, SIH.controller, "rates"), SIH.vehicle, SIH.controller, "rates")
+    ctl.reset(on_ground=True)
+    ref = Reference(np.array([0.0, 0.0, -0.5]), np.zeros(3), np.zeros(3), 0.0)
+    # On its legs, the estimate drifted 0.2 m north and 0.3 m/s east: no tilt asked for.
+    for _ in range(5):
+        sp, info = ctl.step(_state((0.2, 0.0, 0.0), (0.0, 0.3, 0.0)), ref, 0.008)
+    assert sp.roll_rate_rad_s == pytest.approx(0.0, abs=1e-12) and sp.pitch_rate_rad_s == pytest.approx(0.0, abs=1e-12)
+    assert ctl.integral[0] == 0.0 and ctl.integral[1] == 0.0     # nor does it integrate sideways
+    # In the air the same errors are flown.
+    sp, _ = ctl.step(_state((0.2, 0.0, -0.5), (0.0, 0.3, 0.0)), ref, 0.008)
+    assert abs(sp.pitch_rate_rad_s) > 0.1 and abs(sp.roll_rate_rad_s) > 0.1
