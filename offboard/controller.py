@@ -6,9 +6,11 @@ Per step (``Controller.step``):
    (and the reference acceleration) are rotated into the heading frame of the *current* yaw, and
    the yaw error is wrapped to (-pi, pi], so the hover linearization holds at any heading: the
    design's x/y are heading-frame forward/right.
-2. Feedforward from the reference acceleration: ``a_ref - g e3 = -T/m b3`` gives the thrust
-   ``T_ff`` and the tilt (phi_ref, theta_ref) the reference needs; its time derivative (from the
-   reference jerk and yaw rate) gives the body rates of the reference attitude. The attitude and
+2. Feedforward from the reference acceleration: ``a_ref - g e3 + (k_v/m) v_ref = -T/m b3`` gives
+   the thrust ``T_ff`` and the tilt (phi_ref, theta_ref) the reference needs (k_v: the vehicle's
+   linear drag, zero by default); its time derivative (from the reference jerk, acceleration and
+   yaw rate) gives the body rates of the reference attitude. In thrust-torque mode the
+   rotational drag k_w omega_ref is added to the torques. The attitude and
    rate errors are taken against those; the rates design sends those rates as its feedforward.
 3. u = u_trim + u_ff - K e (``u_trim + u_ff`` is the feedforward command).
 4. Limits (``ControllerConfig``): collective within [min, max]_thrust_frac of 4 u_max, body
@@ -17,7 +19,7 @@ Per step (``Controller.step``):
    yaw) and the wrench actually achievable is what is sent.
 5. Encoding to the wire setpoint of the mode, normalized per REFERENCE.md.
 
-Integral states (lqi) are the running integrals of (measured - reference) for x, y, z (world
+Integral states (lqi, and rates / attitude designed with integral action) are the running integrals of (measured - reference) for x, y, z (world
 frame, rotated into the heading frame when used) and psi; they stop while the command saturates
 (conditional integration) and are clamped.
 
@@ -32,6 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import ControllerConfig, VehicleParams
+from .estimate import EstimateConditioner
+from .hover_thrust import HoverThrustEstimator
 from .frames import euler_to_quat, quat_to_euler
 from .model import Mixer, allocation_matrix, max_collective_n, max_torques
 from .state import AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint, VehicleState
@@ -61,6 +65,10 @@ POSITION_TILT_SHARE = 0.7
 INTEGRAL_TILT_SHARE = 0.5
 INTEGRAL_THRUST_SHARE = 0.3         # of m g
 INTEGRAL_YAW_RAD = 0.5              # equivalent yaw error
+# The hover-thrust estimate learns only this far (m) above the ground (Controller.reset).
+AIRBORNE_HEIGHT_M = 0.5
+# Below this height (m) above the ground the horizontal errors are not fed back (level lift-off).
+LIFTOFF_HEIGHT_M = 0.1
 # Relative difference at which a limited command counts as saturated.
 SAT_TOL = 1e-9
 
@@ -139,7 +147,13 @@ class Controller:
 
         self.m = vehicle.mass_kg
         self.g = vehicle.gravity_m_s2
+        self.kv_m = vehicle.drag_linear_n_per_m_s / vehicle.mass_kg     # 1/s
+        self.kw = vehicle.drag_rotational_nm_per_rad_s
+        self.attitude_lag_s = ccfg.attitude_lag_s if "phi" in states else 0.0
         self.max_collective_n = max_collective_n(vehicle)
+        # Newtons -> the wire's normalised thrust: the file's rotor curve (REFERENCE.md) until
+        # the flight stack's hover thrust is known (set_hover_thrust).
+        self.thrust_per_n = 1.0 / self.max_collective_n
         self.t_min_n = ccfg.min_thrust_frac * self.max_collective_n
         self.t_max_n = ccfg.max_thrust_frac * self.max_collective_n
         self.max_tilt_rad = math.radians(ccfg.max_tilt_deg)
@@ -148,6 +162,10 @@ class Controller:
         self.mixer = Mixer.for_vehicle(vehicle)
         self.G = allocation_matrix(vehicle)
 
+        self.conditioner = EstimateConditioner(ccfg.velocity_bias_tau_s, ccfg.estimate_jump_m)
+        # Where the estimate's frame has moved to since the flight began (sum of the resets):
+        # the reference moves with it.
+        self.ref_offset_m = [0.0, 0.0, 0.0]
         self._idx = tuple(ERROR_NAMES.index(s) for s in states)
         self._integral = [0.0, 0.0, 0.0, 0.0]
         # The mixer and allocation as rows of floats for the step (see _mix).
@@ -156,7 +174,16 @@ class Controller:
         self._max_torques = tuple(float(x) for x in self.max_torques_n_m)
         self.max_position_error_m = self._position_error_limits()
         self.max_integral = self._integral_limits()
-        self._integral_bounds = tuple(self.max_integral.tolist())
+        # An integrator the design does not have stays at zero.
+        self._integral_bounds = tuple(lim if name in states else 0.0 for lim, name in
+                                      zip(self.max_integral.tolist(), ERROR_NAMES[12:]))
+        # The hover-thrust estimate (rates / attitude): it remaps newtons to the wire's thrust.
+        self.hover_estimator = None
+        if ccfg.hover_thrust_estimate and mode != "thrust-torque":
+            self.hover_estimator = HoverThrustEstimator(self.m * self.g * self.thrust_per_n, self.g, self.kv_m)
+        self._last_sent = None              # (thrust N, vertical part of the normalised thrust)
+        self._ground_down_m = None          # down (m) of the ground, when the flight started there
+        self._ground_pending = False
         self._last = None
 
     # --- precomputation -------------------------------------------------------------------------
@@ -169,6 +196,10 @@ class Controller:
         j = s.index(state)
         if self.mode == "attitude":
             row = self.command_names.index(tilt_state)
+            if tilt_state in s:
+                # The design models the attitude loop: it settles where tilt = tilt_sp, and the
+                # setpoint also feeds back the tilt: tilt (1 + K_tilt) = -K_state state.
+                return abs(K[row, j] / (1.0 + K[row, s.index(tilt_state)]))
             return abs(K[row, j])
         # The torque (or rate) loop settles where its input is zero: the tilt error balances the
         # position error through the gains of the input that drives that tilt.
@@ -199,9 +230,48 @@ class Controller:
             lim[3] = INTEGRAL_YAW_RAD / k
         return lim
 
-    def reset(self) -> None:
-        """Clear the integrators (call when the vehicle leaves the ground or the law takes over)."""
+    def _remap_thrust(self, hover_thrust: float) -> None:
+        """set_hover_thrust without a jump in what goes on the wire: the z integrator takes up the
+        difference (it was holding the mapping error the new hover thrust removes)."""
+        k1 = self.thrust_per_n
+        self.set_hover_thrust(hover_thrust)
+        k2 = self.thrust_per_n
+        if self._last_sent is None or "int_z" not in self.error_names or k1 == k2:
+            return
+        kiz = self.K[0, self.error_names.index("int_z")]
+        if kiz != 0.0:
+            # u0 = ... - kiz I_z must become (k1 / k2) u0 so that k2 u0' = k1 u0.
+            self._integral[2] -= (k1 / k2 - 1.0) * self._last_sent[0] / kiz
+
+    def set_hover_thrust(self, hover_thrust: float) -> None:
+        """Map newtons to the wire's normalised thrust through the vehicle's hover point: the
+        normalised thrust ``hover_thrust`` (0..1, e.g. PX4's MPC_THR_HOVER or its hover-thrust
+        estimate) gives m g, linearly, as PX4's own position controller maps acceleration to
+        thrust. Replaces the file's rotor curve, which a real vehicle may not follow."""
+        if not (math.isfinite(hover_thrust) and 0.0 < hover_thrust < 1.0):
+            raise ValueError(f"hover thrust must be in (0, 1), got {hover_thrust}")
+        self.thrust_per_n = hover_thrust / (self.m * self.g)
+        if self.mode != "thrust-torque":     # the limits stay fractions of the wire's range
+            self.t_min_n = self.ccfg.min_thrust_frac / self.thrust_per_n
+            self.t_max_n = self.ccfg.max_thrust_frac / self.thrust_per_n
+
+    def thrust_n(self, normalised: float) -> float:
+        """The collective (N) a normalised wire thrust stands for (inverse of the mapping)."""
+        return normalised / self.thrust_per_n
+
+    def reset(self, on_ground: bool = False) -> None:
+        """Clear the integrators and the estimate's history (call when the vehicle leaves the
+        ground or the law takes over). ``on_ground``: the vehicle stands on the ground now; the
+        next state's height is the ground's. Below LIFTOFF_HEIGHT_M above it the horizontal
+        errors are not fed back (a level lift-off: a vehicle on its legs cannot move sideways,
+        and tilt commands from an estimate drifting on the ground tip it over, as a heavy
+        vehicle waiting for its thrust did on PX4), and the hover thrust is not learnt below
+        AIRBORNE_HEIGHT_M."""
         self._integral = [0.0, 0.0, 0.0, 0.0]
+        self.conditioner.reset()
+        self._last_sent = None          # the hover-thrust estimate itself is kept: it is the vehicle's
+        self._ground_pending = bool(on_ground)
+        self._ground_down_m = None
 
     @property
     def integral(self) -> np.ndarray:
@@ -242,6 +312,22 @@ class Controller:
             raise ControllerError(f"attitude quaternion far from unit norm: {list(q)}")
         phi, theta, psi = quat_to_euler((qw, qx, qy, qz))
         c, s = math.cos(psi), math.sin(psi)
+        if self._ground_pending:
+            self._ground_down_m, self._ground_pending = z, False
+        ground = self._ground_down_m
+        if self.hover_estimator is not None:
+            # Only in the air (PX4 waits for its land detector): on the legs the thrust holds
+            # nothing up and the filter would learn a hover thrust of zero.
+            if self._last_sent is not None and dt_s > 0.0 and (ground is None or z < ground - AIRBORNE_HEIGHT_M):
+                self._remap_thrust(self.hover_estimator.update(self._last_sent[1], vz, dt_s))
+        vx, vy, vz, jump = self.conditioner.update(x, y, z, vx, vy, vz, dt_s)
+        off = self.ref_offset_m
+        if jump is not None:
+            # An estimator reset: the vehicle did not move, its estimate did; so does the path.
+            off[0] += jump[0]
+            off[1] += jump[1]
+            off[2] += jump[2]
+        xr, yr, zr = xr + off[0], yr + off[1], zr + off[2]
 
         # World -> heading frame of the current yaw: (forward, right) = Rz(psi)^T (north, east).
         dxn, dyn = x - xr, y - yr
@@ -250,6 +336,9 @@ class Controller:
         evx, evy, evz = c * dvn + s * dve, -s * dvn + c * dve, vz - vzr
         e_psi = math.atan2(math.sin(psi - yaw_ref), math.cos(psi - yaw_ref))
 
+        lifting_off = ground is not None and z > ground - LIFTOFF_HEIGHT_M
+        if lifting_off:
+            ex = ey = evx = evy = 0.0
         clamped = False
         ex_max, ey_max = self.max_position_error_m
         if abs(ex) > ex_max:
@@ -259,6 +348,9 @@ class Controller:
 
         # Feedforward: the thrust vector T b3 = m (g e3 - a_ref), seen in the heading frame.
         if self.feedforward:
+            # Drag: the thrust also pushes k_v v_ref against the air (a_eff = a_ref + k_v/m v_ref).
+            kv = self.kv_m
+            an, ae, ad = an + kv * vxr, ae + kv * vyr, ad + kv * vzr
             af, ar_ = c * an + s * ae, -s * an + c * ae
             vzf = self.g - ad
             t_ff = self.m * math.sqrt(af * af + ar_ * ar_ + vzf * vzf)
@@ -270,6 +362,9 @@ class Controller:
             jn, je, jd = (0.0, 0.0, 0.0) if jr is None else jr.tolist()
             if not math.isfinite(jn + je + jd):
                 raise ControllerError(f"non-finite reference jerk: {jr}")
+            if kv:
+                a0n, a0e, a0d = ref.accel_ned_m_s2.tolist()
+                jn, je, jd = jn + kv * a0n, je + kv * a0e, jd + kv * a0d
             daf = c * jn + s * je + yaw_rate_ref * ar_
             dar = -s * jn + c * je - yaw_rate_ref * af
             # Thrust direction (-af, -ar, vzf) and its derivative (-daf, -dar, -jd).
@@ -291,6 +386,7 @@ class Controller:
             r_ref = -sf * theta_rate + cf * ct * yaw_rate_ref
         else:
             t_ff, phi_ref, theta_ref = self.m * self.g, 0.0, 0.0
+            phi_rate = theta_rate = 0.0
             p_ref, q_ref, r_ref = 0.0, 0.0, yaw_rate_ref
 
         full = [ex, ey, ez, phi - phi_ref, theta - theta_ref, e_psi, evx, evy, evz,
@@ -307,16 +403,26 @@ class Controller:
             u[2] += q_ref
             u[3] += r_ref
         elif self.mode == "attitude":
-            u[1] += phi_ref
-            u[2] += theta_ref
+            # Lead through the flight stack's attitude lag: the setpoint runs ahead by lag x rate.
+            u[1] += phi_ref + self.attitude_lag_s * phi_rate
+            u[2] += theta_ref + self.attitude_lag_s * theta_rate
+        elif self.mode == "thrust-torque" and self.kw and self.feedforward:
+            # the torque that holds the reference rates against rotational drag
+            u[1] += self.kw * p_ref
+            u[2] += self.kw * q_ref
+            u[3] += self.kw * r_ref
         if not all(map(math.isfinite, u)):
             raise ControllerError(f"non-finite command {u} from error {e}")
 
         command, setpoint, values, thrust_sat, att_sat = self._limit_and_encode(u, psi, yaw_ref)
+        if self.hover_estimator is not None:
+            self._last_sent = (command[0], values[0] * math.cos(phi) * math.cos(theta))
 
         integrating = False
         if self.has_integral and not (thrust_sat or att_sat) and dt_s > 0.0:
             lim = self._integral_bounds
+            if lifting_off:
+                dxn = dyn = 0.0
             for i, de in enumerate((dxn, dyn, ez, e_psi)):
                 I[i] = min(max(I[i] + de * dt_s, -lim[i]), lim[i])
             integrating = True
@@ -371,7 +477,7 @@ class Controller:
             lim = self.max_rate_rad_s
             p, q, r = (min(max(v, -lim), lim) for v in u[1:])
             att_sat = p != u[1] or q != u[2] or r != u[3]
-            thrust = t / self.max_collective_n
+            thrust = t * self.thrust_per_n
             sp = RatesSetpoint(thrust, p, q, r)
             return (t, p, q, r), sp, (thrust, p, q, r), thrust_sat, att_sat
         # attitude: the tilt is commanded about the current heading; re-express it for the yaw
@@ -382,7 +488,7 @@ class Controller:
         att_sat = phi != u[1] or theta != u[2]
         phi_sp, theta_sp = retilt(phi, theta, psi - yaw_ref)
         quat = euler_to_quat(phi_sp, theta_sp, yaw_ref)
-        thrust = t / self.max_collective_n
+        thrust = t * self.thrust_per_n
         sp = AttitudeSetpoint(thrust, quat)
         return (t, phi, theta), sp, (thrust, float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])), thrust_sat, att_sat
 

@@ -192,7 +192,7 @@ def idle_info(controller: Controller, sp: Setpoint) -> StepInfo:
     else:
         wire = tuple(float(getattr(sp, f)) for f in _wire_attrs(sp))
     cmd = np.zeros(len(controller.command_names))
-    cmd[0] = sp.thrust * controller.max_collective_n
+    cmd[0] = controller.thrust_n(sp.thrust)
     return StepInfo(error=np.zeros(len(controller.error_names)), command=cmd, command_unlimited=cmd.copy(),
                     setpoint=wire, thrust_ff_n=0.0, phi_ref_rad=0.0, theta_ref_rad=0.0,
                     thrust_saturated=False, attitude_saturated=False, error_clamped=False,
@@ -623,7 +623,7 @@ class Flight:
             if self._confirm_deadline < math.inf:
                 if st.mode == OFFBOARD and st.armed:
                     self._say("mode", "in OFFBOARD, taking off")
-                    self.controller.reset()
+                    self.controller.reset(on_ground=True)
                     self._enter(Phase.TAKEOFF, t_v)
                 elif time.monotonic() > self._confirm_deadline and self._mode_resends < OFFBOARD_RESENDS:
                     # On a lossy link the command (or the switch) may not have arrived although

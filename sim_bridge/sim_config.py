@@ -7,10 +7,14 @@ flat ground at PX4's default home. Example::
     mass_scale = 1.1                 # the real vehicle is 10 % heavier than the design says
     inertia_scale = [1.2, 1.2, 1.0]
     motor_scale = 0.95               # rotors give 95 % of the commanded thrust
-    drag_linear = 0.3                # N/(m/s)
+    drag_linear = 0.3                # N/(m/s); default: the vehicle's drag_linear
     wind = [2.0, 0.0, 0.0]           # m/s NED, blowing towards north
     gust_std = 0.5                   # m/s, 1 sigma per axis
     position_noise = 0.02            # m, 1 sigma, on the reported estimate
+    position_drift = 0.08            # m, 1 sigma: slow estimate error (an EKF's, not white)
+    velocity_drift = 0.15            # m/s, 1 sigma, independent of the position's
+    drift_time_constant = 1.3        # s, of both drifts
+    max_stream_rate_hz = 125.0       # the most any stream is sent at, whatever is asked
     home = [47.397742, 8.545594, 488.0]   # lat deg, lon deg, alt m AMSL
     [sim.params]
     COM_OF_LOSS_T = 1.0
@@ -45,9 +49,9 @@ SIM_SCHEMA = {
     "inertia_scale": Field("vec3", default=(1.0, 1.0, 1.0), checks=(_all_positive,)),
     "motor_scale": Field("float", default=1.0, checks=(positive,)),
     "motor_time_constant": Field("float", default=None, checks=(non_negative,)),
-    "drag_linear": Field("float", default=0.0, checks=(non_negative,)),
+    "drag_linear": Field("float", default=None, checks=(non_negative,)),
     "drag_quadratic": Field("float", default=0.0, checks=(non_negative,)),
-    "drag_rotational": Field("float", default=0.0, checks=(non_negative,)),
+    "drag_rotational": Field("float", default=None, checks=(non_negative,)),
     "external_force": Field("vec3", default=(0.0, 0.0, 0.0)),
     "external_moment": Field("vec3", default=(0.0, 0.0, 0.0)),
     "wind": Field("vec3", default=(0.0, 0.0, 0.0)),
@@ -62,6 +66,10 @@ SIM_SCHEMA = {
     "attitude_noise": Field("float", default=0.0, checks=(non_negative,)),
     "rate_noise": Field("float", default=0.0, checks=(non_negative,)),
     "position_bias": Field("vec3", default=(0.0, 0.0, 0.0)),
+    "position_drift": Field("float", default=0.0, checks=(non_negative,)),
+    "velocity_drift": Field("float", default=0.0, checks=(non_negative,)),
+    "drift_time_constant": Field("float", default=1.0, checks=(positive,)),
+    "max_stream_rate_hz": Field("float", default=1000.0, checks=(in_range(1.0, 1000.0),)),
     "estimate_delay": Field("float", default=0.0, checks=(in_range(0.0, 1.0),)),
     "estimator_settle": Field("float", default=1.0, checks=(non_negative,)),
     "home": Field("floats", default=(47.397742, 8.545594, 488.0), checks=(_home,)),
@@ -78,9 +86,9 @@ class SimConfig:
     inertia_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     motor_scale: float = 1.0
     motor_time_constant_s: float | None = None
-    drag_linear_n_per_m_s: float = 0.0
+    drag_linear_n_per_m_s: float | None = None          # None: the vehicle's
     drag_quadratic_n_per_m2_s2: float = 0.0
-    drag_rotational_nm_per_rad_s: float = 0.0
+    drag_rotational_nm_per_rad_s: float | None = None   # None: the vehicle's
     external_force_body_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
     external_moment_body_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -95,6 +103,10 @@ class SimConfig:
     attitude_noise_rad: float = 0.0
     rate_noise_rad_s: float = 0.0
     position_bias_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_drift_m: float = 0.0
+    velocity_drift_m_s: float = 0.0
+    drift_time_constant_s: float = 1.0
+    max_stream_rate_hz: float = 1000.0
     estimate_delay_s: float = 0.0
     estimator_settle_s: float = 1.0
     home_lat_deg: float = 47.397742
@@ -131,6 +143,8 @@ def parse_sim_table(path: str | Path, table: Any) -> SimConfig:
         position_noise_m=t["position_noise"], velocity_noise_m_s=t["velocity_noise"],
         attitude_noise_rad=t["attitude_noise"], rate_noise_rad_s=t["rate_noise"],
         position_bias_m=t["position_bias"], estimate_delay_s=t["estimate_delay"],
+        position_drift_m=t["position_drift"], velocity_drift_m_s=t["velocity_drift"],
+        drift_time_constant_s=t["drift_time_constant"], max_stream_rate_hz=t["max_stream_rate_hz"],
         estimator_settle_s=t["estimator_settle"], home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt,
         battery_cells=t["battery_cells"], params=params)
 
@@ -142,12 +156,15 @@ def plant_params(vehicle, sim: SimConfig):
     ix, iy, iz = vehicle.inertia_kg_m2
     sx, sy, sz = sim.inertia_scale
     tau = vehicle.motor_time_constant_s if sim.motor_time_constant_s is None else sim.motor_time_constant_s
+    kv = vehicle.drag_linear_n_per_m_s if sim.drag_linear_n_per_m_s is None else sim.drag_linear_n_per_m_s
+    kw = (vehicle.drag_rotational_nm_per_rad_s if sim.drag_rotational_nm_per_rad_s is None
+          else sim.drag_rotational_nm_per_rad_s)
     return plant_params_from_vehicle(
         vehicle, mass_kg=vehicle.mass_kg * sim.mass_scale, inertia_kg_m2=(ix * sx, iy * sy, iz * sz),
         motor_time_constant_s=tau, motor_scale=sim.motor_scale,
-        drag_linear_n_per_m_s=sim.drag_linear_n_per_m_s,
+        drag_linear_n_per_m_s=kv,
         drag_quadratic_n_per_m2_s2=sim.drag_quadratic_n_per_m2_s2,
-        drag_rotational_nm_per_rad_s=sim.drag_rotational_nm_per_rad_s,
+        drag_rotational_nm_per_rad_s=kw,
         external_force_body_n=sim.external_force_body_n,
         external_moment_body_nm=sim.external_moment_body_nm, wind_ned_m_s=sim.wind_ned_m_s,
         gust_std_m_s=sim.gust_std_m_s, gust_time_constant_s=sim.gust_time_constant_s,
@@ -160,4 +177,6 @@ def estimate_params(sim: SimConfig):
 
     return EstimateParams(position_noise_m=sim.position_noise_m, velocity_noise_m_s=sim.velocity_noise_m_s,
                           attitude_noise_rad=sim.attitude_noise_rad, rate_noise_rad_s=sim.rate_noise_rad_s,
-                          position_bias_m=sim.position_bias_m, delay_s=sim.estimate_delay_s)
+                          position_bias_m=sim.position_bias_m, delay_s=sim.estimate_delay_s,
+                          position_drift_m=sim.position_drift_m, velocity_drift_m_s=sim.velocity_drift_m_s,
+                          drift_time_constant_s=sim.drift_time_constant_s)
