@@ -17,6 +17,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from offboard.inner_loops import RATE_INTEGRAL_LIMIT, cascade_gains
+
 # PX4 main / sub modes (custom_mode = main << 16 | sub << 24).
 MODES = {
     "POSCTL": (3, 0),
@@ -237,16 +239,12 @@ class Cascade:
         self.max_collective_n = float(max_collective_n(vehicle))
         self.max_torque_nm = tuple(float(x) for x in max_torques(vehicle))
         self._pinv_rows = [tuple(float(x) for x in row) for row in self.mixer.G_pinv]
-        tau = vehicle.motor_time_constant_s
-        # Rate-loop bandwidth well inside the motor lag (phase margin ~50 deg), outer loops ~4x slower each.
-        self.k_rate = min(20.0, 0.8 / tau) if tau > 0 else 20.0
-        self.ki_rate = 0.3 * self.k_rate
-        self.k_att = self.k_rate / 4.0
-        self.k_att_yaw = self.k_att / 2.0
-        self.k_vel_xy, self.ki_vel_xy = 0.35 * self.k_att, 0.05 * self.k_att
-        self.k_vel_z, self.ki_vel_z = 0.6 * self.k_att, 0.15 * self.k_att
-        self.k_pos_xy = 0.5 * self.k_vel_xy
-        self.k_pos_z = 0.35 * self.k_vel_z
+        g = cascade_gains(vehicle.motor_time_constant_s)
+        self.k_rate, self.ki_rate = g.k_rate, g.ki_rate
+        self.k_att, self.k_att_yaw = g.k_att, g.k_att_yaw
+        self.k_vel_xy, self.ki_vel_xy = g.k_vel_xy, g.ki_vel_xy
+        self.k_vel_z, self.ki_vel_z = g.k_vel_z, g.ki_vel_z
+        self.k_pos_xy, self.k_pos_z = g.k_pos_xy, g.k_pos_z
         self.max_tilt_rad = max_tilt_rad
         self.max_rate_rad_s = max_rate_rad_s
         self.reset()
@@ -320,7 +318,7 @@ class Cascade:
         for i in range(3):
             e = rates_sp[i] - w[i]
             if not freeze_i:
-                self.i_rate[i] = _clip(self.i_rate[i] + self.ki_rate * e * dt, 5.0)
+                self.i_rate[i] = _clip(self.i_rate[i] + self.ki_rate * e * dt, RATE_INTEGRAL_LIMIT)
             out.append(I[i] * (self.k_rate * e + self.i_rate[i]))
         p, q, r = w
         ix, iy, iz = I
