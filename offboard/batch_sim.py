@@ -747,6 +747,13 @@ class BatchClosedLoop:
         tick_s = self.steps_per_tick * self.physics_dt_s
         self.lag = np.ceil(params.delay_s / tick_s - 1e-9).astype(int).clip(0)
         self.u_max = float(controller.vehicle.max_rotor_thrust_n)
+        lags = np.unique(self.lag)
+        self._uniform_lag = int(lags[0]) if len(lags) == 1 else None
+        tp = params
+        self._noisy = ((tp.position_noise_m > 0) | (tp.velocity_noise_m_s > 0) | (tp.attitude_noise_rad > 0)
+                       | (tp.rate_noise_rad_s > 0) | np.any(tp.position_bias_m != 0, axis=1) | (self.lag > 0))
+        self._any_noisy, self._all_noisy = bool(self._noisy.any()), bool(self._noisy.all())
+        self._bias = np.ascontiguousarray(tp.position_bias_m.T)
 
     def _step_plant(self, x, rotors, cmd, gust, step0: int, rng) -> None:
         c, h = self.consts, self.physics_dt_s
@@ -765,16 +772,17 @@ class BatchClosedLoop:
             s += run
 
     def _estimate(self, hist: np.ndarray, k: int, rng) -> np.ndarray:
+        """sim_bridge.plant.Estimator.update over trials: the delayed truth, biased and noisy
+        (trials with none of these get the truth itself)."""
         tp = self.params
-        slots = hist.shape[0]
-        idx = (k - np.minimum(self.lag, k)) % slots
-        base = np.take_along_axis(hist, idx[None, None, :], axis=0)[0]
-        noisy = ((tp.position_noise_m > 0) | (tp.velocity_noise_m_s > 0) | (tp.attitude_noise_rad > 0)
-                 | (tp.rate_noise_rad_s > 0) | np.any(tp.position_bias_m != 0, axis=1) | (self.lag > 0))
-        if not noisy.any():
+        if self._uniform_lag is not None:
+            base = hist[(k - min(self._uniform_lag, k)) % hist.shape[0]].copy()
+        else:
+            idx = (k - np.minimum(self.lag, k)) % hist.shape[0]
+            base = np.take_along_axis(hist, idx[None, None, :], axis=0)[0]
+        if not self._any_noisy:
             return base
         nz = rng.standard_normal((12, self.n))
-        est = base.copy()
         dx, dy, dz = (nz[0:3] * tp.attitude_noise_rad) / 2
         w, x_, y, z = base[QW], base[QX], base[QY], base[QZ]
         qw = w - x_ * dx - y * dy - z * dz
@@ -782,11 +790,14 @@ class BatchClosedLoop:
         qy = y + w * dy - x_ * dz + z * dx
         qz = z + w * dz + x_ * dy - y * dx
         nq = 1.0 / np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        est[QW:QZ + 1] = np.stack([qw * nq, qx * nq, qy * nq, qz * nq])
-        est[PN:PD + 1] = base[PN:PD + 1] + tp.position_bias_m.T + nz[3:6] * tp.position_noise_m
+        est = np.empty_like(base)
+        est[QW], est[QX], est[QY], est[QZ] = qw * nq, qx * nq, qy * nq, qz * nq
+        est[PN:PD + 1] = base[PN:PD + 1] + self._bias + nz[3:6] * tp.position_noise_m
         est[VN:VD + 1] = base[VN:VD + 1] + nz[6:9] * tp.velocity_noise_m_s
         est[P:R + 1] = base[P:R + 1] + nz[9:12] * tp.rate_noise_rad_s
-        return np.where(noisy, est, base)
+        if self._all_noisy:
+            return est
+        return np.where(self._noisy, est, base)
 
     def initial_state(self, ref: RefTable) -> np.ndarray:
         """Every trial at rest at the reference's first point and heading."""
@@ -801,8 +812,7 @@ class BatchClosedLoop:
         u = self.ctl.mixer.unsaturated(np.array([self.ctl.m * self.ctl.g, 0.0, 0.0, 0.0]))
         return np.repeat(u[:, None], self.n, axis=1)
 
-    def run(self, ref: RefTable, rng: np.random.Generator, record=(), saturation_runaway_s: float = 1.0,
-            on_tick=None) -> BatchResult:
+    def run(self, ref: RefTable, rng: np.random.Generator, record=(), on_tick=None) -> BatchResult:
         """Fly every trial along ``ref`` (one entry per control tick, the first the start): the
         estimate at tick k gives the setpoint that flies to tick k+1."""
         n, K = self.n, len(ref.t_s) - 1

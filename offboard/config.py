@@ -24,7 +24,7 @@ GEOMETRIES = ("plus", "x")
 # Upper bound on the loop rate: the link and the simulator are built for 1 kHz.
 MAX_RATE_HZ = 1000.0
 # Top-level tables a vehicle file may hold; each is validated by the module that reads it.
-SECTIONS = ("vehicle", "controller", "gains", "flight", "sim")
+SECTIONS = ("vehicle", "controller", "gains", "flight", "sim", "robust")
 
 
 class ConfigError(Exception):

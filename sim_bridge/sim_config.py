@@ -7,6 +7,8 @@ flat ground at PX4's default home. Example::
     mass_scale = 1.1                 # the real vehicle is 10 % heavier than the design says
     inertia_scale = [1.2, 1.2, 1.0]
     motor_scale = 0.95               # rotors give 95 % of the commanded thrust
+    rotor_scale = [1.0, 0.8, 1.0, 1.0]   # and rotor 2 only 80 % of that
+    arm_scale = 1.05                 # rotor levers 5 % longer than the file says
     drag_linear = 0.3                # N/(m/s)
     wind = [2.0, 0.0, 0.0]           # m/s NED, blowing towards north
     gust_std = 0.5                   # m/s, 1 sigma per axis
@@ -24,6 +26,8 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from offboard.config import ConfigError, Field, check_table, in_range, non_negative, positive
 
@@ -45,6 +49,9 @@ SIM_SCHEMA = {
     "inertia_scale": Field("vec3", default=(1.0, 1.0, 1.0), checks=(_all_positive,)),
     "motor_scale": Field("float", default=1.0, checks=(positive,)),
     "motor_time_constant": Field("float", default=None, checks=(non_negative,)),
+    "rotor_scale": Field("floats", default=None, checks=(_all_positive,)),
+    "arm_scale": Field("float", default=1.0, checks=(positive,)),
+    "torque_coefficient_scale": Field("float", default=1.0, checks=(positive,)),
     "drag_linear": Field("float", default=0.0, checks=(non_negative,)),
     "drag_quadratic": Field("float", default=0.0, checks=(non_negative,)),
     "drag_rotational": Field("float", default=0.0, checks=(non_negative,)),
@@ -78,6 +85,9 @@ class SimConfig:
     inertia_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     motor_scale: float = 1.0
     motor_time_constant_s: float | None = None
+    rotor_scale: tuple[float, ...] | None = None      # thrust scale of each rotor (times motor_scale)
+    arm_scale: float = 1.0                            # true rotor levers / the vehicle file's
+    torque_coefficient_scale: float = 1.0             # true rotor drag torque / the vehicle file's
     drag_linear_n_per_m_s: float = 0.0
     drag_quadratic_n_per_m2_s2: float = 0.0
     drag_rotational_nm_per_rad_s: float = 0.0
@@ -121,7 +131,8 @@ def parse_sim_table(path: str | Path, table: Any) -> SimConfig:
     lat, lon, alt = t["home"]
     return SimConfig(
         mass_scale=t["mass_scale"], inertia_scale=t["inertia_scale"], motor_scale=t["motor_scale"],
-        motor_time_constant_s=t["motor_time_constant"],
+        motor_time_constant_s=t["motor_time_constant"], rotor_scale=t["rotor_scale"],
+        arm_scale=t["arm_scale"], torque_coefficient_scale=t["torque_coefficient_scale"],
         drag_linear_n_per_m_s=t["drag_linear"], drag_quadratic_n_per_m2_s2=t["drag_quadratic"],
         drag_rotational_nm_per_rad_s=t["drag_rotational"],
         external_force_body_n=t["external_force"], external_moment_body_nm=t["external_moment"],
@@ -142,8 +153,18 @@ def plant_params(vehicle, sim: SimConfig):
     ix, iy, iz = vehicle.inertia_kg_m2
     sx, sy, sz = sim.inertia_scale
     tau = vehicle.motor_time_constant_s if sim.motor_time_constant_s is None else sim.motor_time_constant_s
+    from offboard.model import allocation_matrix
+
+    G = allocation_matrix(vehicle)
+    G[1:3] *= sim.arm_scale
+    G[3] *= sim.torque_coefficient_scale
+    if sim.rotor_scale is not None:
+        if len(sim.rotor_scale) != G.shape[1]:
+            raise ConfigError("sim", "sim.rotor_scale", f"needs one entry per rotor ({G.shape[1]}), "
+                              f"got {len(sim.rotor_scale)}")
+        G = G * np.asarray(sim.rotor_scale)
     return plant_params_from_vehicle(
-        vehicle, mass_kg=vehicle.mass_kg * sim.mass_scale, inertia_kg_m2=(ix * sx, iy * sy, iz * sz),
+        vehicle, alloc=tuple(tuple(float(x) for x in row) for row in G), mass_kg=vehicle.mass_kg * sim.mass_scale, inertia_kg_m2=(ix * sx, iy * sy, iz * sz),
         motor_time_constant_s=tau, motor_scale=sim.motor_scale,
         drag_linear_n_per_m_s=sim.drag_linear_n_per_m_s,
         drag_quadratic_n_per_m2_s2=sim.drag_quadratic_n_per_m2_s2,
