@@ -812,10 +812,21 @@ class BatchClosedLoop:
         u = self.ctl.mixer.unsaturated(np.array([self.ctl.m * self.ctl.g, 0.0, 0.0, 0.0]))
         return np.repeat(u[:, None], self.n, axis=1)
 
-    def run(self, ref: RefTable, rng: np.random.Generator, record=(), on_tick=None) -> BatchResult:
+    def subset(self, keep: np.ndarray) -> "BatchClosedLoop":
+        """The same closed loop for the trials ``keep`` (a boolean mask or index array) only."""
+        out = BatchClosedLoop.__new__(BatchClosedLoop)
+        out.__dict__.update(self.__dict__)
+        BatchClosedLoop.__init__(out, self.ctl, self.params.take(keep), 1.0 / self.physics_dt_s, self.envelope,
+                                 self.backend)
+        return out
+
+    def run(self, ref: RefTable, rng: np.random.Generator, record=()) -> BatchResult:
         """Fly every trial along ``ref`` (one entry per control tick, the first the start): the
-        estimate at tick k gives the setpoint that flies to tick k+1."""
+        estimate at tick k gives the setpoint that flies to tick k+1. A trial that fails is
+        dropped from the arrays (its metrics kept as they were), so the living pay for none."""
         n, K = self.n, len(ref.t_s) - 1
+        w = self
+        act = np.arange(n)                       # the trials still flying, in their order
         bc = BatchController(self.ctl, n)
         fs = BatchFlightStack(self.ctl, n, self.control_dt_s)
         x = self.initial_state(ref)
@@ -825,11 +836,9 @@ class BatchClosedLoop:
         hist = np.empty((int(self.lag.max()) + 1, N_BODY, n))
         hist[0] = x
         est = self._estimate(hist, 0, rng)
-        alive = np.ones(n, dtype=bool)
         failure = np.zeros(n, dtype=int)
         failure_t = np.full(n, np.nan)
         sum_sq = np.zeros(n)
-        count = np.zeros(n)
         max_err = np.zeros(n)
         final_err = np.zeros(n)
         max_tilt = np.zeros(n)
@@ -837,55 +846,61 @@ class BatchClosedLoop:
         sat_ticks = np.zeros(n)
         run_len = np.zeros(n)
         longest = np.zeros(n)
+        count = np.zeros(n)
         record = np.asarray(record, dtype=int)
         trace = np.empty((K + 1, N_BODY, len(record))) if len(record) else None
         if trace is not None:
             trace[0] = x[:, record]
-        safe = x.copy()
         for k in range(K):
+            if not len(act):
+                break
             sp, sat, finite = bc.command(est, k, ref, self.control_dt_s)
             u = fs.rotor_commands(sp, est)
             cmd[:] = np.where(u > 0.0, np.minimum(u, self.u_max), 0.0)   # Plant.set_rotor_commands
-            self._step_plant(x, rotors, cmd, gust, k * self.steps_per_tick, rng)
-            # Failures first (a dead trial is parked at the start, harmlessly, and no longer counted).
+            w._step_plant(x, rotors, cmd, gust, k * self.steps_per_tick, rng)
             code = self.envelope.breach(x)
             code = np.where(x[PD] >= 0.0, CRASH, code)
             code = np.where(~(np.isfinite(x).all(axis=0) & finite), NONFINITE, code)
-            new = alive & (code != OK)
-            if new.any():
-                failure[new] = code[new]
-                failure_t[new] = ref.t_s[k + 1]
-                alive &= ~new
-            if not alive.all():
-                dead = ~alive
-                x[:, dead] = safe[:, dead]
-                rotors[:, dead] = cmd[:, dead] = 0.0
-                gust[:, dead] = 0.0
-                bc.integral[:, dead] = 0.0
-                fs.i_rate[:, dead] = 0.0
             err = np.sqrt(((x[PN:PD + 1] - ref.position_ned_m[:, k + 1:k + 2]) ** 2).sum(axis=0))
-            sum_sq += np.where(alive, err * err, 0.0)
-            count += alive
-            max_err = np.where(alive, np.maximum(max_err, err), max_err)
-            final_err = np.where(alive, err, final_err)
+            ok = code == OK
+            # A failing tick is not counted: the metrics are those of the flight up to the failure.
+            e_ok = np.where(ok, err, 0.0)
+            sum_sq[act] += e_ok * e_ok
+            count[act] += ok
+            max_err[act] = np.maximum(max_err[act], e_ok)
+            final_err[act] = np.where(ok, err, final_err[act])
             tilt = np.degrees(np.arccos(np.clip(1.0 - 2.0 * (x[QX] ** 2 + x[QY] ** 2), -1.0, 1.0)))
-            max_tilt = np.where(alive, np.maximum(max_tilt, tilt), max_tilt)
+            max_tilt[act] = np.maximum(max_tilt[act], np.where(ok, tilt, 0.0))
             speed = np.sqrt(x[VN] ** 2 + x[VE] ** 2 + x[VD] ** 2)
-            max_speed = np.where(alive, np.maximum(max_speed, speed), max_speed)
-            sat = sat & alive
-            sat_ticks += sat
-            run_len = np.where(sat, run_len + 1, 0.0)
-            longest = np.maximum(longest, run_len)
+            max_speed[act] = np.maximum(max_speed[act], np.where(ok, speed, 0.0))
+            sat = sat & ok
+            sat_ticks[act] += sat
+            run_len[act] = np.where(sat, run_len[act] + 1, 0.0)
+            longest[act] = np.maximum(longest[act], run_len[act])
             if trace is not None:
-                trace[k + 1] = x[:, record]
+                live = np.isin(record, act)
+                if live.any():
+                    trace[k + 1, :, live] = x[:, np.searchsorted(act, record[live])].T
+                trace[k + 1, :, ~live] = trace[k, :, ~live]
             hist[(k + 1) % hist.shape[0]] = x
-            est = self._estimate(hist, k + 1, rng)
-            if on_tick is not None:
-                on_tick(k + 1, K)
+            if not ok.all():
+                dead = act[~ok]
+                failure[dead] = code[~ok]
+                failure_t[dead] = ref.t_s[k + 1]
+                act = act[ok]
+                w = self.subset(act)
+                x, rotors, cmd, gust = x[:, ok], rotors[:, ok], cmd[:, ok], gust[:, ok]
+                hist = np.ascontiguousarray(hist[:, :, ok])
+                bc.integral = bc.integral[:, ok]
+                bc.n = len(act)
+                fs.i_rate = fs.i_rate[:, ok]
+                if not len(act):
+                    break
+            est = w._estimate(hist, k + 1, rng)
         with np.errstate(invalid="ignore", divide="ignore"):
             rms = np.sqrt(sum_sq / np.maximum(count, 1))
         return BatchResult(rms_error_m=rms, max_error_m=max_err, final_error_m=final_err, max_tilt_deg=max_tilt,
                            max_speed_m_s=max_speed, saturated_fraction=sat_ticks / max(K, 1),
                            longest_saturation_s=longest * self.control_dt_s, failure=failure,
-                           failure_time_s=failure_t, vehicle_steps=n * K * self.steps_per_tick,
+                           failure_time_s=failure_t, vehicle_steps=int(count.sum()) * self.steps_per_tick,
                            trace=trace, trace_ref=ref.position_ned_m.copy() if trace is not None else None)

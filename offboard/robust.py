@@ -396,13 +396,16 @@ class dask_client:
 
 
 def run_on_client(client, spec: SweepSpec, progress=None) -> list[ShardResult]:
-    """One task per shard (the spec scattered once); results as they complete. Dask re-runs the
-    task of a worker that dies (up to ``distributed.scheduler.allowed-failures`` times)."""
+    """One task per shard, each carrying the spec itself (a few kB, so a task can be re-run
+    anywhere with nothing to recover); results as they complete. Dask re-runs the task of a worker
+    that dies (up to ``distributed.scheduler.allowed-failures`` times), ``retries`` one that raised."""
+    import uuid
+
     from distributed import as_completed
 
-    spec_f = client.scatter(spec, broadcast=True)
-    futures = [client.submit(simulate_shard, spec_f, k, key=f"offboard-shard-{spec.seed}-{k}-{id(spec)}",
-                             retries=2) for k in range(spec.n_shards)]
+    tag = uuid.uuid4().hex[:8]
+    futures = [client.submit(simulate_shard, spec, k, key=f"offboard-shard-{tag}-{k}", retries=2)
+               for k in range(spec.n_shards)]
     out = []
     for fut in as_completed(futures):
         out.append(fut.result())

@@ -2,7 +2,6 @@
 offboard's Controller, one trial step by step, in every output mode and on both kernels."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -14,10 +13,9 @@ from offboard.config import load_config
 from offboard.controller import Controller
 from offboard.design import design
 from offboard.model import Mixer, allocation_matrix
-from offboard.state import VehicleState
 from offboard.trajectory import load_trajectory
-from sim_bridge.flight_stack import FlightStack, parse_actuator_target, parse_attitude_target
-from sim_bridge.plant import EstimateParams, Estimator, Plant, plant_params_from_vehicle
+from sim_bridge.closed_loop import fly
+from sim_bridge.plant import EstimateParams, plant_params_from_vehicle
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 KIND = {"thrust-torque": "lqi", "rates": "rates", "attitude": "attitude"}
@@ -29,7 +27,7 @@ TRUTH = dict(mass_scale=1.08, inertia_scale=(1.1, 0.95, 1.05), motor_scale=0.96,
 
 
 def scalar_flight(cfg, mode, traj, ticks, physics_hz=1000.0):
-    """The real parts, one tick at a time: body states (ticks+1, 13)."""
+    """The real parts, one tick at a time: body states (ticks+1, 13), and the controller."""
     v = cfg.vehicle
     ctl = Controller(design(v, cfg.controller, KIND[mode]), v, cfg.controller, mode)
     ix, iy, iz = v.inertia_kg_m2
@@ -40,40 +38,7 @@ def scalar_flight(cfg, mode, traj, ticks, physics_hz=1000.0):
         drag_linear_n_per_m_s=TRUTH["drag_linear"], drag_quadratic_n_per_m2_s2=TRUTH["drag_quadratic"],
         drag_rotational_nm_per_rad_s=TRUTH["drag_rotational"], external_force_body_n=TRUTH["force"],
         external_moment_body_nm=TRUTH["moment"], wind_ned_m_s=TRUTH["wind"], physics_rate_hz=physics_hz)
-    plant = Plant(pp)
-    ref0 = traj.sample(0.0)
-    hover = ctl.mixer.unsaturated(np.array([v.mass_kg * v.gravity_m_s2, 0, 0, 0]))
-    plant.set_state(*ref0.position_ned_m, rotors_n=hover)
-    est = Estimator(EstimateParams(delay_s=TRUTH["delay_s"]))
-    fs = FlightStack(v, control_rate_hz=cfg.controller.rate_hz, max_tilt_rad=math.radians(cfg.controller.max_tilt_deg),
-                     max_rate_rad_s=math.radians(cfg.controller.max_rate_dps))
-    fs.estimator_ready, fs.mode = True, "OFFBOARD"
-    fs._arm()
-    dt = 1.0 / cfg.controller.rate_hz
-    spt = int(round(physics_hz / cfg.controller.rate_hz))
-    e = est.update(plant.snapshot())
-    out = [plant.snapshot().as_tuple()[1:]]
-    for k in range(ticks):
-        t = k * dt
-        state = VehicleState(t, np.array([e.north_m, e.east_m, e.down_m]), np.array([e.vn_m_s, e.ve_m_s, e.vd_m_s]),
-                             np.array([e.qw, e.qx, e.qy, e.qz]), np.array([e.p_rad_s, e.q_rad_s, e.r_rad_s]))
-        sp, _ = ctl.step(state, traj.sample(t), dt)
-        if mode == "thrust-torque":
-            fsp = parse_actuator_target(0, [sp.roll, sp.pitch, sp.yaw, sp.thrust], e.t_s)
-        elif mode == "rates":
-            fsp = parse_attitude_target(128, (1, 0, 0, 0), (sp.roll_rate_rad_s, sp.pitch_rate_rad_s,
-                                                            sp.yaw_rate_rad_s), sp.thrust, None, e.t_s)
-        else:
-            fsp = parse_attitude_target(7, sp.attitude_quat, (0, 0, 0), sp.thrust, None, e.t_s)
-        fs.accept_setpoint(fsp)
-        plant.set_rotor_commands(fs.tick(e, plant.on_ground, plant.crashed))
-        for _ in range(spt):
-            plant.step()
-        snap = plant.snapshot()
-        out.append(snap.as_tuple()[1:])
-        e = est.update(snap)
-    # as_tuple: n e d vn ve vd qw qx qy qz p q r, the batch plant's rows
-    return np.array(out), ctl
+    return fly(ctl, pp, EstimateParams(delay_s=TRUTH["delay_s"]), traj, ticks), ctl
 
 
 def batch_params(v, n):
