@@ -14,7 +14,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 RESULTS_DIR = Path("bench/results")
-PACKAGES = ("numpy", "scipy", "control", "pymavlink", "mavsdk", "quad-offboard")
+PACKAGES = ("numpy", "scipy", "control", "pymavlink", "mavsdk", "numba", "distributed", "quad-offboard")
 
 
 def summarize(samples: Iterable[float]) -> dict[str, float]:
