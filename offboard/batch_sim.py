@@ -20,11 +20,12 @@ Controller). Two things are deliberately narrower than sim_bridge:
 
 Each trial may differ in every physical parameter (:class:`TrialParams`), including the true rotor
 geometry (allocation) and a thrust scale per rotor. The plant kernel runs on numpy
-(:func:`rk4_step_numpy`); with numba installed a compiled kernel (:func:`rk4_step_numba`, the same
+(:func:`rk4_step_numpy`); with numba installed a compiled kernel (:func:`rk4_steps_numba`, the same
 arithmetic in the same order, per trial) is used instead (``backend="auto"``).
 """
 from __future__ import annotations
 
+import importlib.util
 import math
 from dataclasses import dataclass, field, replace
 
@@ -234,17 +235,12 @@ def rk4_step_numpy(c: PlantConstants, x: np.ndarray, rotors: np.ndarray, cmd: np
     x[10], x[11], x[12] = new[7], new[8], new[9]
 
 
-try:  # the compiled kernel: the same arithmetic per trial, in the same order
-    import numba as _numba
-except ImportError:  # pragma: no cover - numpy stays the reference
-    _numba = None
+# The compiled kernel (numba): compiled on first use, so that importing this module (and every
+# `offboard` command) does not pay for importing numba.
+_numba_found = importlib.util.find_spec("numba") is not None
+_compiled = None
 
 
-def _njit(fn):
-    return fn if _numba is None else _numba.njit(cache=True, fastmath=False, inline="always")(fn)
-
-
-@_njit
 def _deriv1(vn, ve, vd, qw, qx, qy, qz, p, q, r, fx0, fy0, fz0, wn, we, wd, kl, kq, kr, m_inv, g,
             Lx, Ly, Lz, ix, iy, iz, cx, cy, cz):  # pragma: no cover - compiled
     """One trial's derivative, term by term as sim_bridge.plant.Plant._dynamics."""
@@ -266,7 +262,6 @@ def _deriv1(vn, ve, vd, qw, qx, qy, qz, p, q, r, fx0, fy0, fz0, wn, we, wd, kl, 
             (Lz - kr * r) / iz - cz * p * q)
 
 
-@_njit
 def _rk4_kernel(x, rotors, cmd, gust, h, m_inv, g, ix, iy, iz, cx, cy, cz, kl, kq, kr, fx0, fy0, fzx,
                 nx, ny, nz, A, alpha, wind, steps):  # pragma: no cover - compiled
     """``steps`` physics steps of every trial in place (gusts held): sim_bridge's Plant.step
@@ -333,9 +328,21 @@ def _rk4_kernel(x, rotors, cmd, gust, h, m_inv, g, ix, iy, iz, cx, cy, cz, kl, k
         x[10, i], x[11, i], x[12, i] = p, q, r
 
 
+def _numba_kernel():
+    """_rk4_kernel compiled (with _deriv1 inlined into it), once per process; numba's cache keeps
+    the machine code between processes."""
+    global _compiled, _deriv1
+    if _compiled is None:
+        import numba
+
+        _deriv1 = numba.njit(cache=True, fastmath=False, inline="always")(_deriv1)
+        _compiled = numba.njit(cache=True, fastmath=False)(_rk4_kernel)
+    return _compiled
+
+
 def rk4_steps_numba(c: PlantConstants, x, rotors, cmd, gust, h: float, steps: int) -> None:
     """``steps`` physics steps in place with the compiled kernel (gusts held over them)."""
-    _rk4_kernel(x, rotors, cmd, gust, h, c.m_inv, c.g, c.ix, c.iy, c.iz, c.cx, c.cy, c.cz, c.kl, c.kq,
+    _numba_kernel()(x, rotors, cmd, gust, h, c.m_inv, c.g, c.ix, c.iy, c.iz, c.cx, c.cy, c.cz, c.kl, c.kq,
                 c.kr, c.fx0, c.fy0, c.fz0, c.nx, c.ny, c.nz, c.alloc_scaled, c.motor_alpha, c.wind, steps)
 
 
@@ -346,8 +353,8 @@ def resolve_backend(backend: str) -> str:
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r} (one of {', '.join(BACKENDS)})")
     if backend == "auto":
-        return "numba" if _numba is not None else "numpy"
-    if backend == "numba" and _numba is None:
+        return "numba" if _numba_found else "numpy"
+    if backend == "numba" and not _numba_found:
         raise ValueError("backend 'numba' needs the numba package (pip install numba)")
     return backend
 
