@@ -14,10 +14,14 @@ the CLI prints it and exits with status 2.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10 (Ubuntu 22.04, Jetson companions): the same parser, from PyPI
+    import tomli as tomllib
 
 DESIGN_KINDS = ("poles", "lqr", "dlqr", "lqi", "rates", "attitude")
 GEOMETRIES = ("plus", "x")

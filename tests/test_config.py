@@ -84,3 +84,31 @@ def test_cli_exit_2_without_traceback(tmp_path, case):
     assert "Traceback" not in p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and str(path) in lines[0] and key in lines[0] and problem in lines[0]
+
+
+# Python 3.10 has no tomllib: the loader must take the same parser from tomli. Run in a fresh
+# interpreter in which importing tomllib fails as it does on 3.10 (a None entry in sys.modules).
+NO_TOMLLIB = r"""
+import sys
+sys.modules["tomllib"] = None
+from offboard.config import ConfigError, load_config, read_toml
+import offboard.config as config
+assert config.tomllib.__name__ == "tomli", config.tomllib
+cfg = load_config(sys.argv[1])
+print(cfg.vehicle.mass_kg)
+try:
+    load_config(sys.argv[2])
+except ConfigError as e:
+    print("ConfigError", e.key, e.problem.split(":")[0])
+"""
+
+
+def test_config_loads_without_tomllib_as_on_python_3_10(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[vehicle\nmass = 1\n")
+    p = subprocess.run([sys.executable, "-c", NO_TOMLLIB, str(CONFIGS / "x500.toml"), str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    mass, refusal = p.stdout.strip().splitlines()
+    assert float(mass) == load_config(CONFIGS / "x500.toml").vehicle.mass_kg
+    assert refusal == "ConfigError  not valid TOML"
