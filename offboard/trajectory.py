@@ -440,6 +440,18 @@ _OPTS: dict[str, tuple[str, ...]] = {
 }
 
 
+def trajectory_kind(spec: str) -> str:
+    """``hover``, ``circle``, ``figure8`` or ``file`` (a waypoint file) for a trajectory spec;
+    ``ValueError`` for anything else (a name is no file: no path to report)."""
+    name = spec.lower()
+    if name in TRAJECTORY_NAMES:
+        return name
+    if Path(spec).suffix.lower() in (".toml", ".csv"):
+        return "file"
+    raise ValueError(f"{spec!r} is not a trajectory: give one of {', '.join(TRAJECTORY_NAMES)} "
+                     "or a waypoint file ending in .toml or .csv")
+
+
 def load_trajectory(spec: str, start_ned_m: Sequence[float], altitude_m: float, **opts: Any) -> Trajectory:
     """Build the trajectory named by ``spec``, flown ``altitude_m`` above ``start_ned_m``.
 
@@ -453,22 +465,15 @@ def load_trajectory(spec: str, start_ned_m: Sequence[float], altitude_m: float, 
       ``speed_m_s``, ``laps`` (1), ``ramp_s`` (3); centered on the start point.
     - a path ending in ``.toml`` or ``.csv``: waypoints (:func:`load_waypoint_file`) from the start point.
 
-    Options that are ``None`` take their default; an option the shape does not take is a
-    ``ValueError``. A bad waypoint file raises :class:`ConfigError`.
+    Options that are ``None`` take their default; an unknown name, or an option the shape does
+    not take, is a ``ValueError``. A bad waypoint file raises :class:`ConfigError`.
     """
     opts = {k: v for k, v in opts.items() if v is not None}
     start = _vec3(start_ned_m, "start_ned_m")
     if not (math.isfinite(altitude_m) and altitude_m >= 0):
         raise ValueError(f"altitude_m must be >= 0, got {altitude_m}")
     top = np.array([start[0], start[1], start[2] - altitude_m])
-    name = spec.lower()
-    if name in TRAJECTORY_NAMES:
-        kind = name
-    elif Path(spec).suffix.lower() in (".toml", ".csv"):
-        kind = "file"
-    else:
-        raise ConfigError(spec, "trajectory", f"not a trajectory: give one of {', '.join(TRAJECTORY_NAMES)} "
-                          "or a waypoint file ending in .toml or .csv")
+    kind = trajectory_kind(spec)
     unknown = sorted(set(opts) - set(_OPTS[kind]))
     if unknown:
         raise ValueError(f"trajectory {spec!r} takes no option {', '.join(unknown)} "

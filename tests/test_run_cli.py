@@ -56,7 +56,10 @@ def test_bad_flight_table_is_a_config_error(tmp_path, capsys):
 def test_unknown_trajectory_is_a_config_error(tmp_path, capsys):
     cfg = quick_config(tmp_path)
     assert main(["run", "--config", str(cfg), "--trajectory", "spiral"]) == 2
-    assert "not a trajectory" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
+    # The file the flight was set up from, the flag, the problem (the name is not a path).
+    assert err == f"offboard: error: {cfg}: --trajectory: 'spiral' is not a trajectory: give one of " \
+                  "hover, circle, figure8 or a waypoint file ending in .toml or .csv", err
 
 
 def test_no_vehicle_is_a_clear_message(tmp_path, capsys):

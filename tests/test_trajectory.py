@@ -227,8 +227,9 @@ def test_missing_file_and_bad_names(tmp_path):
         load_trajectory(str(tmp_path / "nope.toml"), START, 2.0)
     with pytest.raises(ConfigError, match="no such file"):
         load_trajectory(str(tmp_path / "nope.csv"), START, 2.0)
-    with pytest.raises(ConfigError, match="not a trajectory"):
+    with pytest.raises(ValueError, match="'spiral' is not a trajectory") as e:
         load_trajectory("spiral", START, 2.0)
+    assert not isinstance(e.value, ConfigError)        # a name is not a file to report
     with pytest.raises(ValueError, match="takes no option radius_m"):
         load_trajectory("figure8", START, 2.0, radius_m=3.0)
     with pytest.raises(ValueError, match="exactly one of"):

@@ -155,14 +155,18 @@ def setup_flight(args) -> FlightSetup:
         raise ConfigError(cfg.path, "flight.busy_poll_us", "busy polling needs --link pymavlink "
                           "(MAVSDK reads the socket on its own thread); set it to 0 or drop --busy-poll-us")
     trajectory = args.trajectory or fc.trajectory
-    check_trajectory(cfg, fc, trajectory)
+    check_trajectory(cfg, fc, trajectory, "--trajectory" if args.trajectory else "flight.trajectory")
     return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller)
 
 
-def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str) -> None:
+def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, key: str = "flight.trajectory") -> None:
     """Build the trajectory once from a dummy start so a bad name, file or option is a
-    ConfigError before anything connects."""
-    from ..trajectory import load_trajectory
+    ConfigError before anything connects (``key``: where the name came from)."""
+    from ..trajectory import load_trajectory, trajectory_kind
+    try:
+        trajectory_kind(trajectory)
+    except ValueError as e:
+        raise ConfigError(cfg.path, key, str(e)) from None
     try:
         load_trajectory(trajectory, (0.0, 0.0, 0.0), fc.takeoff_altitude_m, **fc.options_for(trajectory))
     except ValueError as e:

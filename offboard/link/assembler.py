@@ -132,10 +132,17 @@ class StateAssembler:
     def odometry(self, pos_ned_m, quat_wxyz, vel_m_s, rates_frd_rad_s, vehicle_time_s,
                  velocity_frame: int):
         """ODOMETRY: a whole state; the velocity is rotated to NED when sent in body FRD."""
-        q = np.asarray(quat_wxyz, dtype=float)
-        v = np.asarray(vel_m_s, dtype=float)
-        if velocity_frame == MAV_FRAME_BODY_FRD and np.all(np.isfinite(q)) and np.linalg.norm(q) > 1e-6:
-            v = quat_to_rot(q / np.linalg.norm(q)) @ v
+        q = tuple(map(float, quat_wxyz))
+        v = vel_m_s
+        if velocity_frame == MAV_FRAME_BODY_FRD:
+            # The norm in plain floats (as attitude() takes it): a NaN, infinite, zero or
+            # overflowing quaternion drops the whole message, whose velocity means nothing in
+            # NED without it (and numpy would warn on the way).
+            n = math.sqrt(sum(c * c for c in q))
+            if not (math.isfinite(n) and n > 1e-6):
+                self.rejected += 1
+                return
+            v = quat_to_rot(np.array(q) / n) @ np.asarray(vel_m_s, dtype=float)
         self.attitude(q, rates_frd_rad_s, vehicle_time_s, quaternion=False)
         self.position(pos_ned_m, v, vehicle_time_s, from_odometry=True)
 

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import os
 import select
+import struct
 import threading
 import time
+import traceback
 from typing import Callable
 
 os.environ.setdefault("MAVLINK20", "1")   # our frames are MAVLink 2 from the first byte
@@ -36,6 +38,9 @@ _FAST_DONE = object()
 # thread stands aside until this long after the last pump (s).
 PUMP_HOLD_S = 0.1
 MAV_STATE_ACTIVE = 4
+# What reading one frame may raise for reasons outside this program: a closed or failing socket
+# (OSError, ValueError on a closed descriptor) or a frame pymavlink's parser could not take.
+RECV_ERRORS = (OSError, ValueError, struct.error, mavlink.MAVError)
 
 
 class Transport:
@@ -84,6 +89,7 @@ class Transport:
         # The socket's readiness, asked without reading (see _queued); used by the pumping thread
         # only (a poll object refuses concurrent calls).
         self._poller: select.poll | None = None
+        self._internal_said: set[tuple[str, str]] = set()
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -269,8 +275,11 @@ class Transport:
             while True:
                 try:
                     msg = self._recv_fast(conn) if fast else conn.recv_msg()
-                except Exception:  # a malformed frame or a closed socket: count, keep going
+                except RECV_ERRORS:  # a closed socket, or a frame pymavlink could not take: count, keep going
                     self.counters.rx_bad += 1
+                    return n
+                except Exception as e:  # a bug of ours, not bad input: said, not counted as garbage
+                    self._internal_error("the receive path", e)
                     return n
                 if msg is None:
                     return n
@@ -316,8 +325,25 @@ class Transport:
         for h in self.handlers:
             try:
                 h(msg)
-            except (ValueError, TypeError, AttributeError, IndexError):
-                self.counters.rx_rejected += 1
+            except Exception as e:  # NaN input is the handlers' to count (rx_rejected): this is a bug
+                self._internal_error(f"the {msg.get_type()} handler", e)
+
+    def _internal_error(self, where: str, e: Exception) -> None:
+        """An exception our own receive code raised: counted (``internal_errors``) and said once
+        per place and kind through ``on_notice`` (with where it was raised), so a programming
+        error shows instead of passing for bad input. The receive thread keeps going: it also
+        carries the HEARTBEATs and ACKs a failsafe landing needs."""
+        self.counters.internal_errors += 1
+        key = (where, type(e).__name__)
+        if key in self._internal_said or self.refusals.notify is None:
+            return
+        self._internal_said.add(key)
+        frame = traceback.extract_tb(e.__traceback__)[-1]
+        try:
+            self.refusals.notify(f"internal error in {where}: {type(e).__name__}: {e} "
+                                 f"({os.path.basename(frame.filename)}:{frame.lineno}); this is a bug")
+        except Exception:  # a broken log sink must not take the receive thread down
+            pass
 
     def _on_foreign(self) -> None:
         self.counters.wrong_address += 1
@@ -360,8 +386,8 @@ class Transport:
             self._framer.vehicle_seen()       # as for any frame from the vehicle
         try:
             handler(decoded)
-        except (ValueError, TypeError, IndexError):
-            c.rx_rejected += 1
+        except Exception as e:  # as in _dispatch: a bug, not bad input
+            self._internal_error(f"the {key[3:]} handler", e)
         if self.on_frame is not None:
             with self._rx_pending_lock:
                 self._rx_pending.append((data, t_wall))
