@@ -21,8 +21,6 @@ Kinds:
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -30,8 +28,9 @@ from typing import Any, Mapping
 import control
 import numpy as np
 
-from .config import Config, ConfigError, ControllerConfig, DESIGN_KINDS, LoopSpec, VehicleParams
-from .model import STATE_ORDER, WRENCH_ORDER, Controllability, QuadModel, controllability, max_torques
+from .config import Config, ControllerConfig, DESIGN_KINDS, LoopSpec, VehicleParams
+from .model import (STATE_ORDER, WRENCH_ORDER, Controllability, QuadModel, controllability, max_collective_n,
+                    max_torques)
 
 INTEGRAL_STATES = ("int_x", "int_y", "int_z", "int_psi")
 RATES_STATES = STATE_ORDER[:9]
@@ -155,6 +154,7 @@ class Design:
     spec: Mapping[str, Any]        # what it was designed from
     warnings: tuple[str, ...] = ()
     from_gains: bool = False       # loaded from the file's [gains] table, not designed anew
+    stale_gains: str = ""          # why the file's [gains] were not used (offboard.gains_file)
 
     @property
     def discrete(self) -> bool:
@@ -244,7 +244,7 @@ def bryson(names: tuple[str, ...], max_values: Mapping[str, float], overrides: M
 def default_max_input(vehicle: VehicleParams, inputs: tuple[str, ...], ccfg: ControllerConfig
                       ) -> dict[str, float]:
     """Bryson input limits from the vehicle: a share of the thrust headroom and torque range."""
-    headroom_n = 4 * vehicle.max_rotor_thrust_n - vehicle.hover_thrust_n
+    headroom_n = max_collective_n(vehicle) - vehicle.hover_thrust_n
     mx, my, mz = max_torques(vehicle)
     rate = math.radians(ccfg.max_rate_dps)
     tilt = math.radians(ccfg.max_tilt_deg)
@@ -438,68 +438,6 @@ def design(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str | None = No
 
 def design_from_config(cfg: Config, kind: str | None = None) -> Design:
     return design(cfg.vehicle, cfg.controller, kind)
-
-
-# --- stored gains ---------------------------------------------------------------------------------
-
-
-def vehicle_fingerprint(raw_vehicle: Mapping[str, Any]) -> str:
-    """A short hash of the [vehicle] table: stored gains are only valid for the vehicle they were
-    designed for."""
-    text = json.dumps(raw_vehicle, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def gains_table(d: Design, raw_vehicle: Mapping[str, Any]) -> dict[str, Any]:
-    """What ``offboard tune --write`` stores in the file's [gains] table."""
-    return {
-        "design": d.kind,
-        "rate_hz": d.rate_hz,
-        "vehicle_hash": vehicle_fingerprint(raw_vehicle),
-        "state_order": list(d.state_order),
-        "input_order": list(d.input_order),
-        "u_trim": [float(x) for x in d.u_trim],
-        "K": [[float(x) for x in row] for row in d.K],
-        "designed_from": json.loads(json.dumps(d.spec, sort_keys=True, default=_jsonable)),
-    }
-
-
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, LoopSpec):
-        return {"zeta": o.zeta, "wn": o.wn_rad_s}
-    return str(o)
-
-
-def load_or_design(cfg: Config, kind: str | None = None) -> Design:
-    """The design the file's [gains] table stores when it matches the vehicle, the kind and the
-    loop rate; otherwise a fresh design. The stored K is used as stored (no redesign)."""
-    fresh = design_from_config(cfg, kind)
-    g = cfg.gains
-    if not g:
-        return fresh
-    kind = kind or cfg.controller.design
-    try:
-        matches = (g.get("design") == kind
-                   and g.get("vehicle_hash") == vehicle_fingerprint(cfg.raw["vehicle"])
-                   # only a discrete design depends on the loop rate
-                   and (kind != "dlqr" or float(g.get("rate_hz")) == cfg.controller.rate_hz)
-                   and tuple(g.get("state_order")) == fresh.state_order
-                   and tuple(g.get("input_order")) == fresh.input_order)
-        K = np.asarray(g["K"], dtype=float)
-    except (TypeError, ValueError, KeyError) as e:
-        raise ConfigError(cfg.path, "gains", f"malformed stored gains ({e}); rerun offboard tune --write") from None
-    if not matches:
-        return fresh
-    if K.shape != fresh.K.shape or not np.all(np.isfinite(K)):
-        raise ConfigError(cfg.path, "gains.K", f"must be a finite {fresh.K.shape[0]} x {fresh.K.shape[1]} matrix")
-    loops = _loops(fresh.kind, fresh.state_order, fresh.input_order, fresh.A, fresh.B, K, fresh.dt_s)
-    poles = np.linalg.eigvals(fresh.A - fresh.B @ K)
-    order = np.lexsort((poles.imag, poles.real))
-    return Design(kind=fresh.kind, state_order=fresh.state_order, input_order=fresh.input_order, K=K,
-                  u_trim=fresh.u_trim, rate_hz=fresh.rate_hz, dt_s=fresh.dt_s, A=fresh.A, B=fresh.B,
-                  poles=poles[order], controllability=fresh.controllability, loops=loops,
-                  spec=dict(g.get("designed_from", {})),
-                  warnings=tuple(_warnings(loops, fresh.rate_hz, fresh.controllability)), from_gains=True)
 
 
 # --- modal analysis (seed 001) ----------------------------------------------------------------------

@@ -11,7 +11,7 @@ import pytest
 
 from offboard.config import load_config
 from offboard.controller import Controller
-from offboard.design import load_or_design
+from offboard.gains_file import load_or_design
 from offboard.envelope import FlightConfig
 from offboard.flight import ExitReason, Flight
 from offboard.link import open_link

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from offboard.cli import build_parser, main
-from offboard.config import load_config
-from offboard.design import load_or_design
+from offboard.config import ConfigError, load_config
+from offboard.gains_file import load_or_design
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = Path(__file__).resolve().parent / "golden"
@@ -119,6 +119,54 @@ def test_write_stores_gains_keeps_comments_and_loads_back(tmp_path, capsys):
     # a changed vehicle makes the stored gains stale: a fresh design is used
     path.write_text(path.read_text().replace("mass = 2.0", "mass = 2.2"))
     assert not load_or_design(load_config(path), "lqi").from_gains
+
+
+
+def _written(tmp_path, capsys, *extra) -> Path:
+    path = tmp_path / "x500.toml"
+    shutil.copy(ROOT / "configs/x500.toml", path)
+    assert tune("--config", str(path), "--design", "lqi", "--write", *extra, capsys=capsys)[0] == 0
+    return path
+
+
+def test_stored_gains_are_fingerprinted_on_parsed_values(tmp_path, capsys):
+    # The same numbers written another way are the same vehicle: the stored gains still apply.
+    path = _written(tmp_path, capsys)
+    path.write_text(path.read_text().replace("mass = 2.0 ", "mass = 2   "))
+    cfg = load_config(path)
+    assert cfg.raw["vehicle"]["mass"] == 2 and isinstance(cfg.raw["vehicle"]["mass"], int)
+    d = load_or_design(cfg, "lqi")
+    assert d.from_gains and d.stale_gains == ""
+
+
+def test_an_lqr_edit_after_write_makes_the_stored_gains_stale_and_says_so(tmp_path, capsys):
+    path = _written(tmp_path, capsys)
+    stored = load_or_design(load_config(path), "lqi")
+    assert stored.from_gains
+    path.write_text(path.read_text().replace("max_state = { x = 0.3,", "max_state = { x = 0.6,"))
+    d = load_or_design(load_config(path), "lqi")
+    assert not d.from_gains
+    assert d.stale_gains == "stored [gains] not used: the [controller] settings changed since offboard tune --write"
+    assert not np.allclose(d.K, stored.K)                  # designed anew from the edited weights
+    # offboard run says it on the console.
+    from offboard.cli.run import setup_flight
+    import argparse
+    setup_flight(argparse.Namespace(config=str(path), mode="thrust-torque", trajectory=None, rate_hz=None,
+                                    no_feedforward=False))
+    err = capsys.readouterr().err
+    assert f"{path}: stored [gains] not used: the [controller] settings changed" in err
+
+
+def test_malformed_stored_gains_are_an_error_whatever_design_is_flown(tmp_path, capsys):
+    path = _written(tmp_path, capsys)
+    text = path.read_text()
+    start = text.index("K = [")
+    end = text.index("]\n", text.index("]", start) + 1) + 2
+    path.write_text(text[:start] + "K = [[1.0, 2.0]]\n" + text[end:])
+    for kind in ("lqi", "lqr"):       # a table for another design is checked too, before any design
+        with pytest.raises(ConfigError) as e:
+            load_or_design(load_config(path), kind)
+        assert e.value.key == "gains.K" and "finite 4 x 16 matrix" in e.value.problem
 
 
 def test_every_documented_option_exists():

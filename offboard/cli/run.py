@@ -130,7 +130,7 @@ class FlightSetup:
 def setup_flight(args) -> FlightSetup:
     """Config, [flight] table, design and controller from the command line (ConfigError on bad input)."""
     from ..controller import Controller
-    from ..design import load_or_design
+    from ..gains_file import load_or_design
 
     cfg = load_config(args.config)
     fc = FlightConfig.from_config(cfg)
@@ -141,6 +141,8 @@ def setup_flight(args) -> FlightSetup:
     if rate_hz != cfg.controller.rate_hz:
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, rate_hz=rate_hz))
     design = load_or_design(cfg, pick_design_kind(cfg, mode))
+    if design.stale_gains:
+        print(f"offboard: {cfg.path}: {design.stale_gains}; designing anew", file=sys.stderr)
     try:
         controller = Controller(design, cfg.vehicle, cfg.controller, mode,
                                 feedforward=not getattr(args, "no_feedforward", False))

@@ -115,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
     from ..gains_file import write_gains
     from ..tune_report import analysis, analysis_table, design_json, design_table
 
-    config = apply_overrides(load_config(args.config), args)
+    file_config = load_config(args.config)
+    config = apply_overrides(file_config, args)
     d = design_from_config(config)
     initial = _pairs("initial", args.initial, d.state_order, config) if args.initial else {}
     result = design_json(config, d)
@@ -126,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         plot_design(d, args.plot, title=f"{config.path.name}: {d.kind}")
         result["plot"] = args.plot
     if args.write:
-        write_gains(config, d)
+        write_gains(file_config, d)     # fingerprinted as the file reads back, overrides apart
         result["written"] = str(config.path)
     if args.json:
         json.dump(result, sys.stdout, indent=2, allow_nan=False)
