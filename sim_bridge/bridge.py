@@ -268,6 +268,7 @@ class SimBridge:
         except (OSError, ValueError):
             return 0
         n = 0
+        lockstep, wall_s = self.clock.lockstep, self.clock.wall_s
         for ep in self.endpoints:
             if ep.sock not in readable:
                 continue
@@ -282,6 +283,12 @@ class SimBridge:
                     except Exception as exc:  # noqa: BLE001 - one bad message never stops the vehicle
                         self.bad.add("malformed")
                         self._event({"t_sim_s": self.plant.t_s, "error": f"{msg.get_type()}: {exc!r}"})
+                # Lockstep steps on each setpoint, and a peer that answers each state at once keeps
+                # this socket from ever running dry: on a busy machine 500 steps took seconds, and
+                # the HEARTBEAT (a wall-clock stream, sent by the caller) went quiet that long while
+                # the state flowed. Back to the caller as soon as a wall-clock stream is due.
+                if lockstep and wall_s() >= self._next_due["wall"]:
+                    break
         return n
 
     def _for_us(self, msg) -> bool:

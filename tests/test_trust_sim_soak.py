@@ -23,6 +23,7 @@ from offboard.signing import enable_signing, load_key, write_new_key
 from sim_bridge.client import MavClient
 from test_sim_link import ROOT, X500
 from test_trust_sim_fuzz import vm_rss_kb
+from waiting import until
 
 SOAK_SIM_S = float(os.environ.get("SOAK_SECONDS", "120"))
 STEP_MS = 50                # a 20 Hz position-setpoint stream
@@ -96,11 +97,12 @@ def test_soak_lockstep_with_periodic_faults(tmp_path):
     reader = threading.Thread(target=lambda: [status.append(json.loads(x)) for x in proc.stdout], daemon=True)
     reader.start()
     try:
-        assert c.wait_heartbeat(20.0) is not None and c.wait("SYS_STATUS", timeout_s=20.0) is not None
-        assert c.set_mode(6) == 0
+        # Bounds for a busy machine: each is a wait for a condition, over as soon as it holds.
+        assert c.wait_heartbeat(60.0) is not None and c.wait("SYS_STATUS", timeout_s=60.0) is not None
+        assert c.set_mode(6, timeout_s=30.0) == 0
         c.position_setpoint(*target_ned(0.0))
-        assert wait_step(c, -1, 3.0) is not None
-        assert c.arm() == 0
+        assert wait_step(c, -1, 30.0) is not None
+        assert c.arm(timeout_s=30.0) == 0
         last_ms, sent, resent, worst_m = -1, 0, 0, 0.0
         kind, start = None, None
         wall0 = time.monotonic()
@@ -125,11 +127,18 @@ def test_soak_lockstep_with_periodic_faults(tmp_path):
         wall_s = time.monotonic() - wall0
         relay.heal()
         end = (vm_rss_kb(proc.pid), open_fds(proc.pid))
-        # Still flying the circle in OFFBOARD, signed, nothing refused but duplicates and reorders.
-        assert c.wait("HEARTBEAT", lambda m: m.base_mode & 128 and m.custom_mode == 6 << 16, 5.0) is not None
-        deadline = time.monotonic() + 5.0
-        while not status and time.monotonic() < deadline:
-            c.pump(0.1)
+        # Still flying the circle in OFFBOARD, signed, nothing refused but duplicates and reorders:
+        # the vehicle's 1 Hz HEARTBEAT and its once-a-second status line after the soak, looked for
+        # while the setpoints go on (each one a lockstep step holding the last target), so the
+        # check sees the flight as it is, not as it is left.
+        n_status = len(status)
+
+        def stream() -> None:
+            c.position_setpoint(*target_ned(t_s))
+
+        offboard_hb = lambda: c.wait("HEARTBEAT", lambda m: m.base_mode & 128 and m.custom_mode == 6 << 16, 0.05)  # noqa: E731
+        assert until(offboard_hb, 60.0, every_s=0.0, poke=stream) is not None
+        assert until(lambda: len(status) > n_status, 60.0, every_s=0.0, poke=lambda: (stream(), c.pump(0.05)))
         st = status[-1]
         assert st["armed"] and not st["failsafe"] and not st["crashed"]
         refused = st["refused"]
@@ -143,7 +152,7 @@ def test_soak_lockstep_with_periodic_faults(tmp_path):
         assert end[1] <= start[1]
         assert end[0] - start[0] < 4096
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(10) == 0
+        assert proc.wait(60) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
