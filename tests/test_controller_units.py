@@ -148,15 +148,26 @@ def test_rates_feedforward_carries_the_yaw_rate():
 
 def test_encoders_produce_their_setpoint_types_normalized():
     v = SIH.vehicle
+    # Independent of the controller: u = u_trim - K e for an error of 5 cm north (no feedforward at
+    # a hover reference, heading 0), normalised as REFERENCE.md writes it for a quad-x: thrust by
+    # 4 u_max, Mx and My by 2 (l / sqrt 2) u_max, Mz by 2 sigma u_max.
+    d = DESIGNS[("sih_quadx.toml", "lqr")]
+    wrench = d.u_trim - d.K[:, d.state_order.index("x")] * 0.05
+    u_max, arm = v.max_rotor_thrust_n, v.arm_length_m
+    m_max = np.array([2 * arm / math.sqrt(2) * u_max, 2 * arm / math.sqrt(2) * u_max,
+                      2 * v.torque_coefficient_m * u_max])
     sp, info = ctrl("lqr").step(state(pos=(0.05, 0.0, -2.0)), ref(), 0.004)
     assert isinstance(sp, ThrustTorqueSetpoint)
     np.testing.assert_allclose([sp.thrust, sp.roll, sp.pitch, sp.yaw],
-                               [info.command[0] / (4 * v.max_rotor_thrust_n),
-                                *(info.command[1:] / ctrl("lqr").max_torques_n_m)])
+                               [wrench[0] / (4 * u_max), *(wrench[1:] / m_max)], rtol=1e-9, atol=1e-12)
+    assert sp.pitch > 0 and sp.thrust == pytest.approx(v.hover_thrust_n / (4 * u_max))   # pitch up: back south
     assert info.setpoint == (sp.thrust, sp.roll, sp.pitch, sp.yaw)
+    d = DESIGNS[("sih_quadx.toml", "rates")]
+    rates_cmd = d.u_trim - d.K[:, d.state_order.index("x")] * 0.05       # (T, p, q, r)
     sp, info = ctrl("rates").step(state(pos=(0.05, 0.0, -2.0)), ref(), 0.004)
     assert isinstance(sp, RatesSetpoint)
-    assert sp.pitch_rate_rad_s == info.command[2]
+    assert sp.pitch_rate_rad_s == pytest.approx(rates_cmd[d.input_order.index("q")], rel=1e-9)
+    assert sp.roll_rate_rad_s == pytest.approx(0.0, abs=1e-12) and sp.yaw_rate_rad_s == pytest.approx(0.0, abs=1e-12)
     # 5 cm north of the reference, facing north: pitch up (positive q) to go back south.
     assert sp.pitch_rate_rad_s > 0
     sp, info = ctrl("attitude").step(state(pos=(0.05, 0.0, -2.0)), ref(), 0.004)

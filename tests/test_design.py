@@ -218,9 +218,32 @@ def test_warnings_for_poor_damping_and_too_fast_loops():
     assert "roll: poorly damped" in text and "yaw: too fast for the loop rate" in text
 
 
-def test_step_metrics_come_from_python_control():
+def _step_by_hand(A: np.ndarray, B: np.ndarray, t_end_s: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """y = x[0] of dx/dt = A x + B (unit step from rest), exact per step: the matrix exponential
+    of [[A, B], [0, 0]] (Van Loan), no python-control."""
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n] = A, B[:, 0]
+    E = scipy.linalg.expm(M * dt_s)
+    Phi, Gam = E[:n, :n], E[:n, n]
+    t = np.arange(0.0, t_end_s, dt_s)
+    x, y = np.zeros(n), np.empty(len(t))
+    for i in range(len(t)):
+        y[i] = x[0]
+        x = Phi @ x + Gam
+    return t, y
+
+
+def test_step_metrics_match_a_step_response_integrated_by_hand():
     d = design(X500.vehicle, X500.controller, "lqr")
     for loop in d.loops.values():
-        info = control.step_info(loop.system())
-        assert loop.settling_s == pytest.approx(info["SettlingTime"])
-        assert loop.overshoot_pct == pytest.approx(info["Overshoot"])
+        A, B = loop.A_cl, loop.B_ref
+        y_ss = float(-np.linalg.solve(A, B)[0, 0])           # the final value, from A and B alone
+        dt = loop.settling_s / 4000
+        t, y = _step_by_hand(A, B, 3 * loop.settling_s, dt)
+        overshoot = max(0.0, (y.max() - y_ss) / y_ss * 100.0)
+        outside = np.nonzero(np.abs(y - y_ss) > 0.02 * abs(y_ss))[0]
+        settling = t[outside[-1] + 1]
+        assert loop.overshoot_pct == pytest.approx(overshoot, abs=0.05), loop.name
+        # python-control's own time grid puts its settling time up to a grid step later.
+        assert loop.settling_s == pytest.approx(settling, rel=0.03), loop.name
