@@ -6,9 +6,12 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
-from offboard.flight import ExitReason
+from offboard.config import load_config
+from offboard.flight import AIRBORNE, ExitReason
+from offboard.logs import read_log
 from test_flight_sim import REPO, Sim, check_logs, fly, free_udp_port, quick_config
 
 
@@ -46,7 +49,16 @@ def test_demo_flies_figure8_and_reports(flights):
     assert [p["phase"] for p in d["phases"]][3:6] == ["takeoff", "track", "land"]
     assert d["track_rms_position_error_m"] < 0.05 and d["track_max_position_error_m"] < 0.10
     assert d["max_tilt_deg"] < 30.0
-    assert d["timing"]["latency_ms_p50"] is not None and d["timing"]["deadline_misses"] >= 0
+    assert d["timing"]["latency_ms_p50"] is not None
+    # The steps timed are the logged steps in the air, and the deadline misses those whose compute
+    # + send took longer than one loop period: counted here from the CSV's timing columns (not
+    # from its deadline_miss flag).
+    log = read_log(out / "flight")
+    flying = np.isin(log.phase, [p.value for p in AIRBORNE])
+    period_us = 1e6 / load_config(out.parent / "x500-quick.toml").controller.rate_hz
+    late = int(np.sum((log.col("compute_us") + log.col("send_us") > period_us) & flying))
+    assert d["timing"]["steps"] == int(flying.sum())
+    assert d["timing"]["deadline_misses"] == late
     assert "position error RMS" in d["summary"] and "p99" in d["summary"]
     assert d["sim_last_status"] and not d["sim_last_status"]["crashed"]
     assert (out / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
