@@ -27,9 +27,9 @@ def test_sigint_lands_disarms_and_flushes_the_logs(tmp_path):
         proc = subprocess.Popen(hover_argv(cfg, port, log_dir), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True, cwd=REPO)
         try:
-            assert wait_phase(log_dir, "track", 30.0)
+            assert wait_phase(log_dir, "track", 90.0)
             proc.send_signal(signal.SIGINT)
-            out, err = proc.communicate(timeout=30)
+            out, err = proc.communicate(timeout=90)
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -40,7 +40,8 @@ def test_sigint_lands_disarms_and_flushes_the_logs(tmp_path):
         phases = [p["phase"] for p in result["phases"]]
         assert phases[-4:] == ["land", "touchdown", "disarm", "done"] and "track" in phases
         assert "landing here" in err
-        assert sim.wait_status(lambda d: d["landed"] and not d["armed"], 5.0), sim.last
+        # Status lines come once a wall second from a process that may wait for a core meanwhile.
+        assert sim.wait_status(lambda d: d["landed"] and not d["armed"], 30.0), sim.last
         check_logs(log_dir)
     finally:
         sim.stop()

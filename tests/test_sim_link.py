@@ -41,9 +41,10 @@ class Sim:
         self.status: list[dict] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
-        assert self.client.wait_heartbeat(15.0) is not None, "no HEARTBEAT from sim-bridge"
+        # Bounds for a busy machine (the imports alone took over 20 s while compiling beside it).
+        assert self.client.wait_heartbeat(60.0) is not None, "no HEARTBEAT from sim-bridge"
         # The boot HEARTBEAT comes first; SYS_STATUS only once the simulator proper runs.
-        assert self.client.wait("SYS_STATUS", timeout_s=20.0) is not None, "sim-bridge never got going"
+        assert self.client.wait("SYS_STATUS", timeout_s=60.0) is not None, "sim-bridge never got going"
 
     def _read(self) -> None:
         for line in self.proc.stdout:

@@ -31,13 +31,17 @@ from pymavlink import mavutil
 from fault_relay import FaultRelay, Faults
 from offboard.flight import ExitReason
 from offboard.logs import read_log
-from scenarios import InBackground, result_of, run_concurrently
+from scenarios import result_of, run_concurrently
 from test_flight_sim import FAST_FAILSAFE, REPO, check_logs, free_udp_port, quick_config, wait_phase
-from test_trust_offboard_helpers import TrustSim, events, fly, result_json
+from test_trust_offboard_helpers import TrustSim, events, result_json
 from waiting import until
 
 # What reading a log file that is still being written may raise: look again.
 PARTIAL_FILE = (FileNotFoundError, ValueError, IndexError)
+
+# The four scenarios run in the first test's setup; each of their waits is bounded for a busy
+# machine, so the module's time limit is their sum, not pytest's default.
+pytestmark = pytest.mark.timeout(600)
 
 LOSS, JITTER_S = 0.20, 0.020
 # Measured on this machine over repeated runs (see the report): rms about 0.03 m, max about 0.09 m
@@ -56,6 +60,28 @@ def _status_after(sim, start: int, pred, timeout_s: float) -> dict | None:
     return until(lambda: next((d for d in sim.lines[start:] if pred(d)), None), timeout_s)
 
 
+def _offboard(cfg: Path, port: int, log_dir: Path, *extra: str) -> subprocess.Popen:
+    """``offboard run --json`` in a process of its own. Two real-time flights in this test's
+    interpreter would share one GIL with each other and with the relays: on a busy machine one
+    loop then waits for the other while its simulated vehicle flies on (a 90 deg tilt was seen)."""
+    return subprocess.Popen([sys.executable, "-m", "offboard", "run", "--config", str(cfg),
+                             "--connect", f"udpin:127.0.0.1:{port}", "--mode", "rates", "--sync", "state",
+                             "--log-dir", str(log_dir), "--json", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+
+
+def _finished(proc: subprocess.Popen, timeout_s: float) -> dict:
+    """The flight's --json result once the process exits (its stderr on the way if it did not)."""
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert out.strip(), err[-3000:]
+    return {**json.loads(out), "stderr": err}
+
+
 def _lossy(tmp: Path) -> dict:
     # A lost HEARTBEAT is 20 % likely: at 1 Hz, 6 s without one is 0.2^6 = 6e-5 likely per second.
     cfg = quick_config(tmp, heartbeat_timeout_s=6.0)
@@ -65,8 +91,8 @@ def _lossy(tmp: Path) -> dict:
     relay.to_vehicle = Faults(loss=LOSS, jitter_s=JITTER_S)
     sim = TrustSim(cfg, relay.vehicle_port, [], lockstep=False, log_path=tmp / "sim.log")
     try:
-        r = fly(cfg, client_port, tmp / "log", mode="rates", trajectory="figure8")
-        down = sim.wait_status(lambda d: d["landed"] and not d["armed"], 10.0)
+        r = _finished(_offboard(cfg, client_port, tmp / "log", "--trajectory", "figure8"), 120.0)
+        down = sim.wait_status(lambda d: d["landed"] and not d["armed"], 30.0)
         return {"r": r, "down": down, "relay": relay.stats, "log": tmp / "log"}
     finally:
         sim.stop()
@@ -80,19 +106,20 @@ def _cut(tmp: Path) -> dict:
     sim = TrustSim(cfg, relay.vehicle_port, [], lockstep=False, log_path=tmp / "sim.log")
     log_dir = tmp / "log"
     try:
-        flight = InBackground(fly, cfg, client_port, log_dir, reconnect=1, reconnect_wait_s=30.0)
-        tracking = wait_phase(log_dir, "track", 30.0)
+        proc = _offboard(cfg, client_port, log_dir, "--trajectory", "hover", "--reconnect", "1",
+                         "--reconnect-wait-s", "30")
+        tracking = wait_phase(log_dir, "track", 60.0)
         t_cut = time.monotonic()
         n_lines = len(sim.lines)
         relay.cut(3.0)
-        noticed = _wait_event(log_dir, "failsafe", 5.0)
+        noticed = _wait_event(log_dir, "failsafe", 30.0)
         t_noticed = time.monotonic() - t_cut
-        sim_failsafe = _status_after(sim, n_lines, lambda d: d["failsafe"], 5.0)
+        sim_failsafe = _status_after(sim, n_lines, lambda d: d["failsafe"], 30.0)
         t_sim_failsafe = time.monotonic() - t_cut
-        flight.join(60.0)
-        return {"r": flight.result, "tracking": tracking, "noticed": noticed, "t_noticed_s": t_noticed,
-                "sim_failsafe": sim_failsafe, "t_sim_failsafe_s": t_sim_failsafe, "alive": flight.alive,
-                "down": sim.wait_status(lambda d: d["landed"] and not d["armed"], 10.0), "log": log_dir,
+        r = _finished(proc, 120.0)
+        return {"r": r, "tracking": tracking, "noticed": noticed, "t_noticed_s": t_noticed,
+                "sim_failsafe": sim_failsafe, "t_sim_failsafe_s": t_sim_failsafe, "code": proc.returncode,
+                "down": sim.wait_status(lambda d: d["landed"] and not d["armed"], 30.0), "log": log_dir,
                 "relay": relay.stats}
     finally:
         sim.stop()
@@ -111,21 +138,21 @@ def _killed(tmp: Path) -> dict:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
     out = {"log": log_dir}
     try:
-        out["tracking"] = wait_phase(log_dir, "track", 30.0)
+        out["tracking"] = wait_phase(log_dir, "track", 90.0)
         sims[0].kill()                                   # SIGKILL
         t_kill = time.monotonic()
-        out["noticed"] = _wait_event(log_dir, "failsafe", 5.0)
+        out["noticed"] = _wait_event(log_dir, "failsafe", 30.0)
         out["t_noticed_s"] = time.monotonic() - t_kill
         # The logs as they are while offboard runs on: everything up to the kill parses.
         out["csv_rows_after_kill"] = len(read_log(log_dir))
         sims.append(TrustSim(cfg, port, [], lockstep=False, log_path=tmp / "sim1.log"))
         t_restart = time.monotonic()
-        out["refound"] = _wait_track_again(log_dir, 30.0)
+        out["refound"] = _wait_track_again(log_dir, 90.0)
         out["t_refound_s"] = time.monotonic() - t_restart
         proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=30)
+        stdout, stderr = proc.communicate(timeout=90)
         out.update(code=proc.returncode, stdout=stdout, stderr=stderr)
-        out["down"] = sims[1].wait_status(lambda d: d["landed"] and not d["armed"], 10.0)
+        out["down"] = sims[1].wait_status(lambda d: d["landed"] and not d["armed"], 30.0)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -153,10 +180,10 @@ def _offboard_killed(tmp: Path) -> dict:
                              "--sync", "state", "--log-dir", str(log_dir)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     try:
-        tracking = wait_phase(log_dir, "track", 30.0) and _csv_has_phase(log_dir, "track", 30.0)
+        tracking = wait_phase(log_dir, "track", 90.0) and _csv_has_phase(log_dir, "track", 30.0)
         proc.kill()
         t_kill = time.time()
-        proc.wait(10)
+        proc.wait(30)
         mlog = mavutil.mavlink_connection(str(log_dir / "flight.tlog"), dialect="common")
         n, last_t = 0, 0.0
         while (m := mlog.recv_match()) is not None:
@@ -182,19 +209,20 @@ def _wait_track_again(log_dir: Path, timeout_s: float) -> bool:
 @pytest.fixture(scope="module")
 def scenarios(tmp_path_factory):
     return run_concurrently({"lossy": _lossy, "cut": _cut, "killed": _killed, "offboard_killed": _offboard_killed},
-                            tmp_path_factory, join_s=120.0)
+                            tmp_path_factory, join_s=400.0)
 
 
 def test_twenty_percent_loss_and_jitter_still_fly_the_figure8(scenarios):
     d = result_of(scenarios, "lossy")
     r = d["r"]
-    assert r.reason is ExitReason.COMPLETE, r.detail
-    c = r.counters
+    assert r["reason"] == "COMPLETE", (r["detail"], r["stderr"][-2000:])
+    c = r["counters"]
+    rms, worst = r["track_rms_position_error_m"], r["track_max_position_error_m"]
     print(f"\nmeasured lossy figure-8 (loss {LOSS:.0%} each way, jitter {JITTER_S * 1e3:.0f} ms): rms "
-          f"{r.track_rms_m:.4f} m max {r.track_max_m:.4f} m tilt {r.max_tilt_deg:.1f} deg; relay {d['relay']}; "
-          f"out_of_order {c['out_of_order']} skipped {r.timing['skipped_no_fresh_state']}")
-    assert r.track_rms_m < LOSSY_RMS_BOUND_M and r.track_max_m < LOSSY_MAX_BOUND_M
-    assert r.in_envelope
+          f"{rms:.4f} m max {worst:.4f} m tilt {r['max_tilt_deg']:.1f} deg; relay {d['relay']}; "
+          f"out_of_order {c['out_of_order']} skipped {r['timing']['skipped_no_fresh_state']}")
+    assert rms < LOSSY_RMS_BOUND_M and worst < LOSSY_MAX_BOUND_M
+    assert r["in_envelope"]
     rs = d["relay"]
     assert rs.to_client.dropped > 100 and rs.to_vehicle.dropped > 100     # the faults were real
     assert c["out_of_order"] > 0                                            # and reordered the streams
@@ -209,12 +237,11 @@ def test_a_three_second_cut_fails_safe_then_offboard_reconnects_and_flies_again(
           f"failsafe {d['t_sim_failsafe_s']:.2f} s after the cut (COM_OF_LOSS_T "
           f"{FAST_FAILSAFE['params']['COM_OF_LOSS_T']} s; status lines come once a second)")
     assert d["sim_failsafe"], "sim-bridge never failed safe"
-    assert not d["alive"]
     r = d["r"]
-    assert r.reason is ExitReason.COMPLETE, r.detail                 # the second flight
-    assert len(r.attempts) == 1 and r.attempts[0]["reason"] == "STALE_STATE", r.attempts
-    assert "track" in r.attempts[0]["phases"]
-    assert [p for p, _ in r.phases][-1] == "done"
+    assert d["code"] == 0 and r["reason"] == "COMPLETE", (r["detail"], r["stderr"][-2000:])   # the second flight
+    assert len(r["attempts"]) == 1 and r["attempts"][0]["reason"] == "STALE_STATE", r["attempts"]
+    assert "track" in r["attempts"][0]["phases"]
+    assert [p["phase"] for p in r["phases"]][-1] == "done"
     kinds = [e[1] for e in events(d["log"])]
     assert kinds.count("reconnect") == 2 and kinds.count("exit") == 2   # lost, waited, back; two flights
     assert d["down"]
