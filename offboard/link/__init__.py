@@ -83,6 +83,7 @@ class LinkCounters:
     udp_filter_releases: int = 0     # times it was opened to everyone again (the vehicle went quiet)
     out_of_order: int = 0            # state older than the newest already taken (reordered, duplicated)
     internal_errors: int = 0         # exceptions in our own receive code (a bug; said on the console)
+    unadmitted: int = 0              # good frames from addresses not (yet) taken for the vehicle
     signing: Any = None              # offboard.signing.SigningCounters when signing is on
     by_type: dict[str, int] = field(default_factory=dict)
 

@@ -185,6 +185,10 @@ class DatagramFramer:
             return True
         return False
 
+    def vehicle_quiet(self) -> bool:
+        """No datagram from the vehicle's address for :data:`VEHICLE_QUIET_S` (or none known)."""
+        return time.monotonic() - self._vehicle_t > VEHICLE_QUIET_S
+
     def vehicle_seen(self) -> None:
         """The frame just parsed is from the vehicle: send to where it came from, and only there."""
         conn, addr = self.conn, self.addr

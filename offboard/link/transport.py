@@ -23,7 +23,7 @@ from . import fastpath  # noqa: E402
 from . import CommandResult, FrameSink, LinkCounters, LinkError, NoHeartbeatError, VehicleStatus, normalize_url  # noqa: E402
 from ..signing import enable_signing  # noqa: E402
 from .datagram import DatagramFramer  # noqa: E402
-from .trust import RefusalReporter  # noqa: E402
+from .trust import PeerAdmission, RefusalReporter, coherent_state  # noqa: E402
 from .px4 import (MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER,  # noqa: E402
                   MAV_TYPE_ONBOARD_CONTROLLER, MODE_FLAG_SAFETY_ARMED, Px4Mode,
                   ACK_IN_PROGRESS, ACK_TEMPORARILY_REJECTED)
@@ -90,6 +90,10 @@ class Transport:
         # only (a poll object refuses concurrent calls).
         self._poller: select.poll | None = None
         self._internal_said: set[tuple[str, str]] = set()
+        # Which UDP address is the vehicle (offboard.link.trust.PeerAdmission); None where the
+        # link has one peer by construction (serial, TCP) or signing decides.
+        self.admission: PeerAdmission | None = None
+        self._on_notice = on_notice
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -111,6 +115,8 @@ class Transport:
             self._signed = True
         if DatagramFramer.applies_to(self._conn):
             self._framer = DatagramFramer(self._conn, self._on_truncated, self._on_foreign, self.counters)
+            if not self._signed:
+                self.admission = PeerAdmission(self._on_notice, self.target_system)
             if hasattr(select, "poll"):
                 self._poller = select.poll()
                 self._poller.register(self._conn.port.fileno(), select.POLLIN)
@@ -313,6 +319,8 @@ class Transport:
         key = f"rx.{msg.get_type()}"
         self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
         self._log_frame(msg.get_msgbuf())
+        if self.admission is not None and not self._admitted(msg):
+            return
         self._track(msg)
         if self.target_system is not None and (
                 msg.get_srcSystem() != self.target_system
@@ -345,6 +353,33 @@ class Transport:
         except Exception:  # a broken log sink must not take the receive thread down
             pass
 
+    def _admitted(self, msg) -> bool:
+        """Whether a frame comes from the address taken for the vehicle; before one is (or once
+        it went quiet), the frame is evidence for :class:`PeerAdmission`, and the frame that makes
+        an address the vehicle's goes on."""
+        adm, addr = self.admission, self._framer.addr
+        if addr == adm.vehicle and not self._framer.vehicle_quiet():
+            return True
+        if addr == adm.vehicle:
+            adm.vehicle = None          # quiet: it may come back from another address
+        t = msg.get_type()
+        if t == "HEARTBEAT":
+            if msg.type in NOT_A_VEHICLE_TYPES or msg.autopilot == MAV_AUTOPILOT_INVALID or msg.get_srcSystem() == 0:
+                return False
+            adm.heartbeat(addr, msg)
+        else:
+            ok = coherent_state(msg)
+            if ok is not None:
+                adm.state(addr, msg, ok)
+        taken = adm.decide(addr)
+        if taken is None:
+            self.counters.unadmitted += 1
+            return False
+        self.target_system, self.target_component = taken.system_id, taken.component_id
+        if t != "HEARTBEAT" and taken.last_heartbeat is not None:
+            self._track(taken.last_heartbeat)      # the status from its newest HEARTBEAT
+        return True
+
     def _on_foreign(self) -> None:
         self.counters.wrong_address += 1
         self.refusals.poke()
@@ -373,6 +408,9 @@ class Transport:
         entry = self._fast.get(fastpath.frame_msg_id(data))
         if entry is None or data[5] != self.target_system or data[6] != self.target_component or self._signed:
             return False       # not a hot message from our vehicle, or signing is on: pymavlink's
+        adm = self.admission
+        if adm is not None and self._framer.addr != adm.vehicle:
+            return False       # not (yet) from the address taken for the vehicle: admission's
         decoder, key, handler = entry
         decoded = decoder(data)
         if decoded is None:
@@ -428,7 +466,7 @@ class Transport:
             raise NoHeartbeatError(
                 f"no HEARTBEAT from {who} on {self.url} within {timeout_s:g} s "
                 f"({self.counters.rx_messages} MAVLink messages, {self.counters.rx_bad} bad frames "
-                f"received){self.refusals.connect_hint()}. Check that the vehicle or simulator runs and sends to this address "
+                f"received){self.refusals.connect_hint()}{self.admission.hint() if self.admission else ''}. Check that the vehicle or simulator runs and sends to this address "
                 f"(PX4 SITL sends to 127.0.0.1:14540: use udpin:0.0.0.0:14540), and that no "
                 f"other program holds the port.")
         st = self.status()

@@ -1,4 +1,5 @@
-"""Who the controller listens to: refusal reporting for the signing check and the peer filter.
+"""Who the controller listens to: refusal reporting for the signing check and the peer filter,
+and which UDP address is taken for the vehicle (:class:`PeerAdmission`).
 
 The receive thread counts every frame it refuses (unsigned, bad signature, replayed, wrong peer,
 garbage) in :class:`~offboard.link.LinkCounters`; :class:`RefusalReporter` turns growth in those
@@ -7,9 +8,12 @@ the log too. The key itself never appears in any message here.
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
-from typing import Callable
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Callable
 
 REPORT_INTERVAL_S = 1.0
 
@@ -72,3 +76,138 @@ class RefusalReporter:
         if c.wrong_peer:
             parts.append(f"; {c.wrong_peer} frames from systems other than the configured vehicle ignored")
         return "".join(parts)
+
+
+# --- which address is the vehicle (UDP) ----------------------------------------------------------
+
+ADMIT_HEARTBEATS = 2       # vehicle HEARTBEATs from one address before it is taken for the vehicle
+ADMIT_STATES = 10          # finite, coherent state messages from it meanwhile (PX4 streams 30-100 Hz)
+MAX_CANDIDATES = 64        # addresses remembered (the newest; a flood from many ports cannot grow it)
+UNIT_QUATERNION_TOL = 0.1  # |q| within 1 +- this for an ATTITUDE_QUATERNION to be coherent
+ADMIT_LISTEN_S = 1.0       # s an address is heard before it is taken: time for a rival to show
+
+
+@dataclass
+class Candidate:
+    """What one source address sent while the vehicle was not yet known."""
+
+    addr: tuple
+    system_id: int
+    component_id: int
+    heartbeats: int = 0
+    good_states: int = 0
+    bad_states: int = 0            # NaN, infinity, a quaternion far from unit length
+    last_heartbeat: Any = None
+    first_t: float = 0.0           # s (monotonic) of its first HEARTBEAT
+
+    @property
+    def consistent(self) -> bool:
+        return (self.heartbeats >= ADMIT_HEARTBEATS and self.good_states >= ADMIT_STATES
+                and self.bad_states == 0)
+
+    @property
+    def claims(self) -> bool:
+        """It looks like a vehicle so far: HEARTBEATs and state, none of it bad."""
+        return self.heartbeats >= ADMIT_HEARTBEATS and self.good_states >= 1 and self.bad_states == 0
+
+    def describe(self) -> str:
+        host, port = self.addr[:2]
+        return (f"{host}:{port} (system {self.system_id}, {self.heartbeats} HEARTBEATs, "
+                f"{self.good_states} good and {self.bad_states} bad state messages)")
+
+
+def coherent_state(msg) -> bool | None:
+    """Whether a state message is finite and coherent; None for a message that is not state."""
+    t = msg.get_type()
+    if t == "ATTITUDE_QUATERNION":
+        v = (msg.q1, msg.q2, msg.q3, msg.q4, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        if not all(math.isfinite(x) for x in v):
+            return False
+        return abs(math.sqrt(sum(x * x for x in v[:4])) - 1.0) <= UNIT_QUATERNION_TOL
+    if t == "LOCAL_POSITION_NED":
+        return all(math.isfinite(x) for x in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
+    if t == "ODOMETRY":
+        v = (msg.x, msg.y, msg.z, *msg.q, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        if not all(math.isfinite(x) for x in v):
+            return False
+        return abs(math.sqrt(sum(x * x for x in msg.q)) - 1.0) <= UNIT_QUATERNION_TOL
+    if t == "ATTITUDE":
+        return all(math.isfinite(x) for x in (msg.roll, msg.pitch, msg.yaw, msg.rollspeed,
+                                                 msg.pitchspeed, msg.yawspeed))
+    return None
+
+
+class PeerAdmission:
+    """Which UDP address is the vehicle: the one whose HEARTBEATs come with a finite, coherent
+    state stream (:data:`ADMIT_HEARTBEATS`, :data:`ADMIT_STATES`, no bad state at all) for
+    :data:`ADMIT_LISTEN_S`, and the only address that looks like a vehicle for its system id. Two consistent addresses claiming one system are
+    reported (``notify``, once) and neither is taken: signing decides then (a signed link takes
+    no unsigned frame, so this is not used there)."""
+
+    def __init__(self, notify: Callable[[str], None] | None = None, target_system: int | None = None,
+                 clock=time.monotonic):
+        self.notify = notify
+        self._clock = clock
+        self.target_system = target_system
+        self.candidates: OrderedDict[tuple, Candidate] = OrderedDict()
+        self.vehicle: tuple | None = None          # the admitted address
+        self.rivals: tuple[tuple, ...] = ()
+        self._said_rivals: set = set()
+
+    def _candidate(self, addr, msg) -> Candidate | None:
+        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        if self.target_system is not None and sysid != self.target_system:
+            return None
+        c = self.candidates.get(addr)
+        if c is None or (c.system_id, c.component_id) != (sysid, compid):
+            if len(self.candidates) >= MAX_CANDIDATES:
+                self.candidates.popitem(last=False)
+            c = self.candidates[addr] = Candidate(addr, sysid, compid, first_t=self._clock())
+        return c
+
+    def heartbeat(self, addr, msg) -> None:
+        c = self._candidate(addr, msg)
+        if c is not None:
+            c.heartbeats += 1
+            c.last_heartbeat = msg
+
+    def state(self, addr, msg, ok: bool) -> None:
+        c = self.candidates.get(addr)       # state before any HEARTBEAT from there says nothing
+        if c is None or (c.system_id, c.component_id) != (msg.get_srcSystem(), msg.get_srcComponent()):
+            return
+        if ok:
+            c.good_states += 1
+        else:
+            c.bad_states += 1
+
+    def decide(self, addr) -> Candidate | None:
+        """The candidate at ``addr`` if it is now to be taken for the vehicle (rivals reported)."""
+        c = self.candidates.get(addr)
+        if c is None or not c.consistent or self._clock() - c.first_t < ADMIT_LISTEN_S:
+            return None
+        rivals = tuple(o.addr for o in self.candidates.values()
+                       if o.addr != addr and o.system_id == c.system_id and o.claims)
+        if rivals:
+            self.rivals = (addr, *rivals)
+            key = frozenset(self.rivals)
+            if key not in self._said_rivals and self.notify is not None:
+                self._said_rivals.add(key)
+                names = ", ".join(f"{a[0]}:{a[1]}" for a in self.rivals)
+                self.notify(f"{len(self.rivals)} addresses claim to be system {c.system_id}: {names}; "
+                            "none is taken for the vehicle (sign the link with --signing-key)")
+            return None
+        self.vehicle = addr
+        self.rivals = ()
+        return c
+
+    def hint(self) -> str:
+        """For the connect error: who was heard and why none was taken."""
+        if self.rivals:
+            names = ", ".join(f"{a[0]}:{a[1]}" for a in self.rivals)
+            return f"; several addresses claim the same system ({names}): none was taken"
+        heard = sorted(self.candidates.values(), key=lambda c: -c.heartbeats)[:3]
+        if not heard:
+            return ""
+        return ("; heard HEARTBEATs, but no address sent them with a finite, coherent state stream "
+                f"({ADMIT_HEARTBEATS} HEARTBEATs and {ADMIT_STATES} state messages, none bad): "
+                + "; ".join(c.describe() for c in heard))
