@@ -25,8 +25,8 @@ except ModuleNotFoundError:  # Python 3.10 (Ubuntu 22.04, Jetson companions): th
 
 DESIGN_KINDS = ("poles", "lqr", "dlqr", "lqi", "rates", "attitude")
 GEOMETRIES = ("plus", "x")
-# Upper bound on the loop rate: the link and the simulator are built for 1 kHz.
-MAX_RATE_HZ = 1000.0
+# Bounds of the loop rate (Hz): the link and the simulator are built for 1 kHz.
+MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0
 # Top-level tables a vehicle file may hold; each is validated by the module that reads it.
 SECTIONS = ("vehicle", "controller", "gains", "flight", "sim")
 
@@ -243,7 +243,7 @@ VEHICLE_SCHEMA = {
 
 CONTROLLER_SCHEMA = {
     "design": Field("str", default="lqr", checks=(one_of(*DESIGN_KINDS),)),
-    "rate_hz": Field("float", default=250.0, checks=(in_range(1.0, MAX_RATE_HZ),)),
+    "rate_hz": Field("float", default=250.0, checks=(in_range(MIN_RATE_HZ, MAX_RATE_HZ),)),
     "poles": Field("table", default=None),
     "lqr": Field("table", default=None),
     "limits": Field("table", default=None),

@@ -34,10 +34,9 @@ import numpy as np
 from .config import ControllerConfig, VehicleParams
 from .frames import euler_to_quat, quat_to_euler
 from .model import Mixer, allocation_matrix, max_collective_n, max_torques
-from .state import AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint, VehicleState
+from .state import MODES, AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint, VehicleState
 from .trajectory import Reference
 
-MODES = ("thrust-torque", "rates", "attitude")
 DESIGN_FOR_MODE = {"thrust-torque": ("poles", "lqr", "dlqr", "lqi"), "rates": ("rates",),
                    "attitude": ("attitude",)}
 

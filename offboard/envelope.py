@@ -14,8 +14,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from .config import Config, ConfigError, Field, check_table, in_range, non_negative, one_of, positive
+from .state import MODES
 
-MODES = ("thrust-torque", "rates", "attitude")
 FAILSAFE_ACTIONS = ("hold", "land")
 
 

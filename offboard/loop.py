@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0
+from .config import MAX_RATE_HZ, MIN_RATE_HZ
+
 # Timing samples kept per list: beyond this a uniform reservoir sample of all steps, so a long
 # flight's memory stays flat while its percentiles still describe the whole flight.
 MAX_TIMING_SAMPLES = 50_000

@@ -75,3 +75,5 @@ class AttitudeSetpoint:
 
 
 Setpoint = ThrustTorqueSetpoint | RatesSetpoint | AttitudeSetpoint
+# The output modes, one setpoint type each (the one list: controller, [flight] mode, --mode).
+MODES = ("thrust-torque", "rates", "attitude")

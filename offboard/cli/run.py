@@ -9,8 +9,9 @@ import sys
 import time
 from pathlib import Path
 
-from ..config import Config, ConfigError, load_config
-from ..envelope import MODES, FlightConfig
+from ..config import MAX_RATE_HZ, MIN_RATE_HZ, Config, ConfigError, load_config
+from ..envelope import FlightConfig
+from ..state import MODES
 
 DESCRIPTION = """\
 Connect to a vehicle (PX4 SITL, sim-bridge, a real flight controller), stream the state-feedback
@@ -136,8 +137,8 @@ def setup_flight(args) -> FlightSetup:
     fc = FlightConfig.from_config(cfg)
     mode = args.mode or fc.mode
     rate_hz = float(args.rate_hz) if args.rate_hz else cfg.controller.rate_hz
-    if not 1.0 <= rate_hz <= 1000.0:
-        raise ConfigError(cfg.path, "--rate-hz", f"must be in [1, 1000] Hz, got {rate_hz:g}")
+    if not MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ:
+        raise ConfigError(cfg.path, "--rate-hz", f"must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz, got {rate_hz:g}")
     if rate_hz != cfg.controller.rate_hz:
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, rate_hz=rate_hz))
     design = load_or_design(cfg, pick_design_kind(cfg, mode))

@@ -8,7 +8,7 @@ import math
 import sys
 from typing import Any
 
-from ..config import (DESIGN_KINDS, INPUT_NAMES, INTEGRAL_NAMES, POLE_LOOPS, STATE_NAMES, Config,
+from ..config import (MAX_RATE_HZ, MIN_RATE_HZ, DESIGN_KINDS, INPUT_NAMES, INTEGRAL_NAMES, POLE_LOOPS, STATE_NAMES, Config,
                       ConfigError, LoopSpec, load_config)
 
 EXAMPLES = """\
@@ -95,8 +95,8 @@ def apply_overrides(config: Config, args: argparse.Namespace) -> Config:
     if args.design:
         changes["design"] = args.design
     if args.rate_hz is not None:
-        if not 1.0 <= args.rate_hz <= 1000.0:
-            raise ConfigError(config.path, "--rate-hz", f"must be in [1, 1000], got {args.rate_hz}")
+        if not MIN_RATE_HZ <= args.rate_hz <= MAX_RATE_HZ:
+            raise ConfigError(config.path, "--rate-hz", f"must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}], got {args.rate_hz}")
         changes["rate_hz"] = args.rate_hz
     for flag, attr, names in (("max-state", "max_state", STATE_NAMES), ("max-input", "max_input", INPUT_NAMES),
                               ("max-integral", "max_integral", INTEGRAL_NAMES),
