@@ -23,7 +23,7 @@ from offboard.link.encode import NotFiniteSetpoint, TYPE_MASK_ATTITUDE, TYPE_MAS
 from offboard.link.px4 import HOLD, OFFBOARD, Px4Mode  # noqa: E402
 from offboard.state import AttitudeSetpoint, RatesSetpoint, ThrustTorqueSetpoint  # noqa: E402
 from offboard.cli.demo import free_udp_port
-from offboard.link.trust import ADMIT_HEARTBEATS, ADMIT_STATES  # noqa: E402
+from offboard.link.trust import ADMIT_HEARTBEATS  # noqa: E402
 from waiting import until
 
 
@@ -289,9 +289,8 @@ def test_a_busy_poll_reads_only_what_waits():
         tr = link.transport
         tr.open()
         # What it takes to be taken for the vehicle (offboard.link.trust.PeerAdmission).
-        for ms in range(1, ADMIT_STATES + 1):
-            if ms <= ADMIT_HEARTBEATS:
-                veh.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(mav), to)
+        for ms in range(1, ADMIT_HEARTBEATS + 1):
+            veh.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(mav), to)
             send_state(ms)
         tr.wait_heartbeat(5.0)
         assert tr.can_pump

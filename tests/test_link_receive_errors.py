@@ -18,7 +18,7 @@ from offboard.cli.demo import free_udp_port  # noqa: E402
 from offboard.link import fastpath  # noqa: E402
 from offboard.link.assembler import MAV_FRAME_BODY_FRD, StateAssembler  # noqa: E402
 from offboard.link.pymavlink_link import PymavlinkLink  # noqa: E402
-from offboard.link.trust import ADMIT_HEARTBEATS, ADMIT_STATES  # noqa: E402
+from offboard.link.trust import ADMIT_HEARTBEATS  # noqa: E402
 from test_trust_offboard_helpers import TinyVehicle  # noqa: E402
 from waiting import until  # noqa: E402
 
@@ -28,9 +28,8 @@ def _linked(notices: list[str]):
     link = PymavlinkLink(f"udpin:127.0.0.1:{port}", on_notice=notices.append)
     vehicle = TinyVehicle(port)
     link.transport.open()
-    for i in range(ADMIT_STATES):          # what it takes to be taken for the vehicle
-        if i < ADMIT_HEARTBEATS:
-            vehicle.heartbeat()
+    for _ in range(ADMIT_HEARTBEATS):      # what it takes to be taken for the vehicle
+        vehicle.heartbeat()
         vehicle.state()
     assert until(lambda: link.status() is not None, 10.0)
     return link, vehicle

@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from offboard.cli.demo import free_udp_port  # noqa: E402
 from offboard.flight import ExitReason  # noqa: E402
 from offboard.link import NoHeartbeatError, open_link  # noqa: E402
-from offboard.link.trust import ADMIT_HEARTBEATS, ADMIT_LISTEN_S, ADMIT_STATES, PeerAdmission  # noqa: E402
+from offboard.link.trust import ADMIT_HEARTBEATS, PeerAdmission  # noqa: E402
 from test_flight_sim import REPO, check_logs, quick_config  # noqa: E402
 from test_link_pymavlink import TinyVehicle  # noqa: E402
 from test_trust_offboard_helpers import TrustSim, fly  # noqa: E402
@@ -59,7 +59,7 @@ print(n, flush=True)
 """
 
 
-def _hb(sysid=1, compid=1):
+def _hb():
     return mavlink.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3)
 
 
@@ -87,50 +87,44 @@ def _state(ok=True):
     return mavlink.MAVLink_attitude_quaternion_message(0, *q, 0.0, 0.0, 0.0)
 
 
-class _Clock:
-    t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
-def _feed(adm: PeerAdmission, addr, good=ADMIT_STATES, bad=0, heartbeats=ADMIT_HEARTBEATS):
-    """Messages from ``addr`` spread over the listening time; what was taken on the way."""
+def _feed(adm: PeerAdmission, addr, heartbeats=ADMIT_HEARTBEATS, good=3, bad=0):
+    """HEARTBEATs and state from ``addr`` (bad state first); what was taken on the way."""
     taken = None
-    n = max(good + bad, heartbeats)
-    for i in range(n):
-        adm._clock.t += 1.2 * ADMIT_LISTEN_S / n
+    for i in range(max(heartbeats, good + bad)):
         if i < heartbeats:
             adm.heartbeat(addr, _Msg(_hb()))
-        if i < bad:
-            adm.state(addr, _Msg(_state(False)), False)
-        elif i < good + bad:
-            adm.state(addr, _Msg(_state()), True)
+        if i < good + bad:
+            adm.state(addr, _Msg(_state(i >= bad)), i >= bad)
         taken = adm.decide(addr) or taken
     return taken
 
 
-def test_an_address_is_taken_only_with_heartbeats_and_a_clean_state_stream():
-    adm = PeerAdmission(clock=_Clock())
-    a, b, c = ("127.0.0.1", 1000), ("127.0.0.1", 1001), ("127.0.0.1", 1002)
-    assert _feed(adm, a, good=0) is None                       # HEARTBEATs alone
-    assert _feed(adm, b, good=ADMIT_STATES, bad=1) is None     # one NaN state: never
-    assert adm.vehicle is None
-    taken = _feed(adm, c)
-    assert taken is not None and taken.addr == c and adm.vehicle == c
+def test_an_address_is_taken_with_heartbeats_and_never_after_a_bad_state():
+    a, b = ("127.0.0.1", 1000), ("127.0.0.1", 1001)
+    adm = PeerAdmission()
+    assert _feed(adm, a, heartbeats=ADMIT_HEARTBEATS - 1) is None      # not yet
+    taken = _feed(adm, a, heartbeats=1, good=0)
+    assert taken is not None and taken.addr == a and adm.vehicle == a
     assert (taken.system_id, taken.component_id) == (1, 1)
+    adm = PeerAdmission()
+    assert _feed(adm, b, heartbeats=5, good=10, bad=1) is None         # one NaN state: never
+    assert adm.vehicle is None and "1 bad state" in adm.hint()
 
 
 def test_two_addresses_claiming_one_system_are_reported_and_neither_is_taken():
     lines: list[str] = []
-    adm = PeerAdmission(lines.append, clock=_Clock())
-    a, b = ("127.0.0.1", 2000), ("127.0.0.1", 2001)
-    assert _feed(adm, a, good=1) is None                       # a claims system 1 ...
-    assert _feed(adm, b) is None                               # ... while b would be taken
+    adm = PeerAdmission(lines.append)
+    a, b, c = ("127.0.0.1", 2000), ("127.0.0.1", 2001), ("127.0.0.1", 2002)
+    assert _feed(adm, a, heartbeats=1) is None                  # a claims system 1 ...
+    assert _feed(adm, b) is None                                # ... while b would be taken
     assert adm.decide(a) is None and adm.decide(b) is None and adm.vehicle is None
     assert len(lines) == 1 and "127.0.0.1:2000" in lines[0] and "127.0.0.1:2001" in lines[0]
     assert "system 1" in lines[0]
     assert "127.0.0.1:2000" in adm.hint() and "127.0.0.1:2001" in adm.hint()
+    # A flooder's NaN state ends its claim: the one that is left is taken.
+    assert _feed(adm, c, heartbeats=1, good=0, bad=1) is None
+    _feed(adm, a, heartbeats=0, good=0, bad=1)
+    assert adm.decide(b) is not None and adm.vehicle == b
 
 
 def test_two_vehicles_on_one_system_id_are_refused_by_address_at_connect():

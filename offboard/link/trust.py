@@ -81,10 +81,8 @@ class RefusalReporter:
 # --- which address is the vehicle (UDP) ----------------------------------------------------------
 
 ADMIT_HEARTBEATS = 2       # vehicle HEARTBEATs from one address before it is taken for the vehicle
-ADMIT_STATES = 10          # finite, coherent state messages from it meanwhile (PX4 streams 30-100 Hz)
 MAX_CANDIDATES = 64        # addresses remembered (the newest; a flood from many ports cannot grow it)
 UNIT_QUATERNION_TOL = 0.1  # |q| within 1 +- this for an ATTITUDE_QUATERNION to be coherent
-ADMIT_LISTEN_S = 1.0       # s an address is heard before it is taken: time for a rival to show
 
 
 @dataclass
@@ -98,17 +96,17 @@ class Candidate:
     good_states: int = 0
     bad_states: int = 0            # NaN, infinity, a quaternion far from unit length
     last_heartbeat: Any = None
-    first_t: float = 0.0           # s (monotonic) of its first HEARTBEAT
 
     @property
     def consistent(self) -> bool:
-        return (self.heartbeats >= ADMIT_HEARTBEATS and self.good_states >= ADMIT_STATES
-                and self.bad_states == 0)
+        """Enough HEARTBEATs, and whatever state it sent finite and coherent. State is not
+        required: a flight stack may stream it only once asked (after connect)."""
+        return self.heartbeats >= ADMIT_HEARTBEATS and self.bad_states == 0
 
     @property
     def claims(self) -> bool:
-        """It looks like a vehicle so far: HEARTBEATs and state, none of it bad."""
-        return self.heartbeats >= ADMIT_HEARTBEATS and self.good_states >= 1 and self.bad_states == 0
+        """It looks like a vehicle so far: a HEARTBEAT, and no bad state."""
+        return self.heartbeats >= 1 and self.bad_states == 0
 
     def describe(self) -> str:
         host, port = self.addr[:2]
@@ -138,16 +136,15 @@ def coherent_state(msg) -> bool | None:
 
 
 class PeerAdmission:
-    """Which UDP address is the vehicle: the one whose HEARTBEATs come with a finite, coherent
-    state stream (:data:`ADMIT_HEARTBEATS`, :data:`ADMIT_STATES`, no bad state at all) for
-    :data:`ADMIT_LISTEN_S`, and the only address that looks like a vehicle for its system id. Two consistent addresses claiming one system are
+    """Which UDP address is the vehicle: one that sent :data:`ADMIT_HEARTBEATS` vehicle
+    HEARTBEATs and no state that is not finite and coherent (NaN, infinity, a quaternion far from
+    unit length disqualify it for good), while no other address claims its system id (a
+    HEARTBEAT and no bad state). Two consistent addresses claiming one system are
     reported (``notify``, once) and neither is taken: signing decides then (a signed link takes
     no unsigned frame, so this is not used there)."""
 
-    def __init__(self, notify: Callable[[str], None] | None = None, target_system: int | None = None,
-                 clock=time.monotonic):
+    def __init__(self, notify: Callable[[str], None] | None = None, target_system: int | None = None):
         self.notify = notify
-        self._clock = clock
         self.target_system = target_system
         self.candidates: OrderedDict[tuple, Candidate] = OrderedDict()
         self.vehicle: tuple | None = None          # the admitted address
@@ -162,7 +159,7 @@ class PeerAdmission:
         if c is None or (c.system_id, c.component_id) != (sysid, compid):
             if len(self.candidates) >= MAX_CANDIDATES:
                 self.candidates.popitem(last=False)
-            c = self.candidates[addr] = Candidate(addr, sysid, compid, first_t=self._clock())
+            c = self.candidates[addr] = Candidate(addr, sysid, compid)
         return c
 
     def heartbeat(self, addr, msg) -> None:
@@ -183,7 +180,7 @@ class PeerAdmission:
     def decide(self, addr) -> Candidate | None:
         """The candidate at ``addr`` if it is now to be taken for the vehicle (rivals reported)."""
         c = self.candidates.get(addr)
-        if c is None or not c.consistent or self._clock() - c.first_t < ADMIT_LISTEN_S:
+        if c is None or not c.consistent:
             return None
         rivals = tuple(o.addr for o in self.candidates.values()
                        if o.addr != addr and o.system_id == c.system_id and o.claims)
@@ -208,6 +205,5 @@ class PeerAdmission:
         heard = sorted(self.candidates.values(), key=lambda c: -c.heartbeats)[:3]
         if not heard:
             return ""
-        return ("; heard HEARTBEATs, but no address sent them with a finite, coherent state stream "
-                f"({ADMIT_HEARTBEATS} HEARTBEATs and {ADMIT_STATES} state messages, none bad): "
-                + "; ".join(c.describe() for c in heard))
+        return (f"; heard HEARTBEATs, but no address sent {ADMIT_HEARTBEATS} of them with only finite, "
+                "coherent state: " + "; ".join(c.describe() for c in heard))
