@@ -17,6 +17,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from offboard.config import ControllerConfig
+
 # PX4 main / sub modes (custom_mode = main << 16 | sub << 24).
 MODES = {
     "POSCTL": (3, 0),
@@ -214,6 +216,11 @@ def _quat_from_rot_cols(xb, yb, zb):
     return ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
 
 
+# The limits a vehicle file's [controller.limits] gives when it gives none (one owner: offboard.config).
+DEFAULT_MAX_TILT_RAD = math.radians(ControllerConfig.max_tilt_deg)
+DEFAULT_MAX_RATE_RAD_S = math.radians(ControllerConfig.max_rate_dps)
+
+
 def _clip(v: float, lim: float) -> float:
     return lim if v > lim else (-lim if v < -lim else v)
 
@@ -224,8 +231,8 @@ def _clip(v: float, lim: float) -> float:
 class Cascade:
     """PX4-style cascaded loops for the NOMINAL vehicle. Gains follow from its motor lag."""
 
-    def __init__(self, vehicle, dt_s: float, max_tilt_rad: float = math.radians(35.0),
-                 max_rate_rad_s: float = math.radians(220.0)):
+    def __init__(self, vehicle, dt_s: float, max_tilt_rad: float = DEFAULT_MAX_TILT_RAD,
+                 max_rate_rad_s: float = DEFAULT_MAX_RATE_RAD_S):
         from offboard.model import Mixer, max_collective_n, max_torques
 
         self.vehicle = vehicle
@@ -371,7 +378,7 @@ class FlightStack:
     """Modes, arming and failsafes on sim time; drives the plant's rotor commands."""
 
     def __init__(self, vehicle, params: dict[str, float] | None = None, control_rate_hz: float = 250.0,
-                 max_tilt_rad: float = math.radians(35.0), max_rate_rad_s: float = math.radians(220.0)):
+                 max_tilt_rad: float = DEFAULT_MAX_TILT_RAD, max_rate_rad_s: float = DEFAULT_MAX_RATE_RAD_S):
         self.vehicle = vehicle
         self.params = dict(PARAM_DEFAULTS)
         if params:

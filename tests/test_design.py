@@ -10,8 +10,8 @@ import pytest
 import scipy.linalg
 from scipy.integrate import solve_ivp
 
-from offboard.config import LoopSpec, load_config
-from offboard.design import (augment_integral, design, modal_response, modal_sum, second_order_poles,
+from offboard.config import LoopSpec, Rotor, load_config
+from offboard.design import (augment_integral, default_max_input, design, modal_response, modal_sum, second_order_poles,
                              wrench_model)
 from offboard.model import STATE_ORDER, QuadModel
 
@@ -247,3 +247,12 @@ def test_step_metrics_match_a_step_response_integrated_by_hand():
         assert loop.overshoot_pct == pytest.approx(overshoot, abs=0.05), loop.name
         # python-control's own time grid puts its settling time up to a grid step later.
         assert loop.settling_s == pytest.approx(settling, rel=0.03), loop.name
+
+
+def test_the_bryson_thrust_limit_takes_every_rotor_of_a_custom_geometry():
+    # Half the thrust headroom: (n u_max - m g) / 2 with the vehicle's n rotors, six here.
+    rotors = tuple(Rotor(0.3 * math.cos(k * math.pi / 3), 0.3 * math.sin(k * math.pi / 3), 1 if k % 2 else -1)
+                   for k in range(6))
+    hexa = dataclasses.replace(X500.vehicle, geometry="custom", rotors=rotors)
+    limits = default_max_input(hexa, ("T",), X500.controller)
+    assert limits["T"] == pytest.approx(0.5 * (6 * hexa.max_rotor_thrust_n - hexa.hover_thrust_n))
