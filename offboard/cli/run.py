@@ -9,8 +9,9 @@ import sys
 import time
 from pathlib import Path
 
-from ..config import Config, ConfigError, load_config
-from ..envelope import MODES, FlightConfig
+from ..config import MAX_RATE_HZ, MIN_RATE_HZ, Config, ConfigError, load_config
+from ..envelope import FlightConfig
+from ..state import MODES
 
 DESCRIPTION = """\
 Connect to a vehicle (PX4 SITL, sim-bridge, a real flight controller), stream the state-feedback
@@ -135,17 +136,19 @@ class FlightSetup:
 def setup_flight(args) -> FlightSetup:
     """Config, [flight] table, design and controller from the command line (ConfigError on bad input)."""
     from ..controller import Controller
-    from ..design import load_or_design
+    from ..gains_file import load_or_design
 
     cfg = load_config(args.config)
     fc = FlightConfig.from_config(cfg)
     mode = args.mode or fc.mode
     rate_hz = float(args.rate_hz) if args.rate_hz else cfg.controller.rate_hz
-    if not 1.0 <= rate_hz <= 1000.0:
-        raise ConfigError(cfg.path, "--rate-hz", f"must be in [1, 1000] Hz, got {rate_hz:g}")
+    if not MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ:
+        raise ConfigError(cfg.path, "--rate-hz", f"must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz, got {rate_hz:g}")
     if rate_hz != cfg.controller.rate_hz:
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, rate_hz=rate_hz))
     design = load_or_design(cfg, pick_design_kind(cfg, mode))
+    if design.stale_gains:
+        print(f"offboard: {cfg.path}: {design.stale_gains}; designing anew", file=sys.stderr)
     try:
         controller = Controller(design, cfg.vehicle, cfg.controller, mode,
                                 feedforward=not getattr(args, "no_feedforward", False))
@@ -160,15 +163,19 @@ def setup_flight(args) -> FlightSetup:
         raise ConfigError(cfg.path, "flight.busy_poll_us", "busy polling needs --link pymavlink "
                           "(MAVSDK reads the socket on its own thread); set it to 0 or drop --busy-poll-us")
     trajectory = args.trajectory or fc.trajectory
-    check_trajectory(cfg, fc, trajectory)
+    check_trajectory(cfg, fc, trajectory, "--trajectory" if args.trajectory else "flight.trajectory")
     return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller,
                        force_disarm=bool(getattr(args, "force_disarm", False)))
 
 
-def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str) -> None:
+def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, key: str = "flight.trajectory") -> None:
     """Build the trajectory once from a dummy start so a bad name, file or option is a
-    ConfigError before anything connects."""
-    from ..trajectory import load_trajectory
+    ConfigError before anything connects (``key``: where the name came from)."""
+    from ..trajectory import load_trajectory, trajectory_kind
+    try:
+        trajectory_kind(trajectory)
+    except ValueError as e:
+        raise ConfigError(cfg.path, key, str(e)) from None
     try:
         load_trajectory(trajectory, (0.0, 0.0, 0.0), fc.takeoff_altitude_m, **fc.options_for(trajectory))
     except ValueError as e:

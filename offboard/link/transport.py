@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import os
 import select
+import struct
 import threading
 import time
+import traceback
 from typing import Callable
 
 os.environ.setdefault("MAVLINK20", "1")   # our frames are MAVLink 2 from the first byte
@@ -21,7 +23,7 @@ from . import dialect, fastpath  # noqa: E402
 from . import CommandResult, FrameSink, LinkCounters, LinkError, NoHeartbeatError, VehicleStatus, normalize_url  # noqa: E402
 from ..signing import enable_signing  # noqa: E402
 from .datagram import DatagramFramer  # noqa: E402
-from .trust import RefusalReporter  # noqa: E402
+from .trust import PeerAdmission, RefusalReporter, coherent_state  # noqa: E402
 from .px4 import (MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER,  # noqa: E402
                   MAV_TYPE_ONBOARD_CONTROLLER, MODE_FLAG_SAFETY_ARMED, Px4Mode,
                   ACK_IN_PROGRESS, ACK_TEMPORARILY_REJECTED, CMD_REQUEST_MESSAGE, MSG_ID_AUTOPILOT_VERSION)
@@ -38,6 +40,9 @@ PUMP_HOLD_S = 0.1
 # What the vehicle says about itself when asked (MAV_CMD_REQUEST_MESSAGE), kept as it comes.
 ABOUT_MESSAGES = frozenset({"AUTOPILOT_VERSION", "COMPONENT_METADATA", "COMPONENT_INFORMATION"})
 MAV_STATE_ACTIVE = 4
+# What reading one frame may raise for reasons outside this program: a closed or failing socket
+# (OSError, ValueError on a closed descriptor) or a frame pymavlink's parser could not take.
+RECV_ERRORS = (OSError, ValueError, struct.error, mavlink.MAVError)
 
 
 class Transport:
@@ -90,6 +95,11 @@ class Transport:
         # The socket's readiness, asked without reading (see _queued); used by the pumping thread
         # only (a poll object refuses concurrent calls).
         self._poller: select.poll | None = None
+        self._internal_said: set[tuple[str, str]] = set()
+        # Which UDP address is the vehicle (offboard.link.trust.PeerAdmission); None where the
+        # link has one peer by construction (serial, TCP) or signing decides.
+        self.admission: PeerAdmission | None = None
+        self._on_notice = on_notice
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -111,6 +121,8 @@ class Transport:
             self._signed = True
         if DatagramFramer.applies_to(self._conn):
             self._framer = DatagramFramer(self._conn, self._on_truncated, self._on_foreign, self.counters)
+            if not self._signed:
+                self.admission = PeerAdmission(self._on_notice, self.target_system)
             if hasattr(select, "poll"):
                 self._poller = select.poll()
                 self._poller.register(self._conn.port.fileno(), select.POLLIN)
@@ -275,8 +287,11 @@ class Transport:
             while True:
                 try:
                     msg = self._recv_fast(conn) if fast else conn.recv_msg()
-                except Exception:  # a malformed frame or a closed socket: count, keep going
+                except RECV_ERRORS:  # a closed socket, or a frame pymavlink could not take: count, keep going
                     self.counters.rx_bad += 1
+                    return n
+                except Exception as e:  # a bug of ours, not bad input: said, not counted as garbage
+                    self._internal_error("the receive path", e)
                     return n
                 if msg is None:
                     return n
@@ -319,6 +334,8 @@ class Transport:
         key = f"rx.{msg.get_type()}"
         self.counters.by_type[key] = self.counters.by_type.get(key, 0) + 1
         self._log_frame(msg.get_msgbuf())
+        if self.admission is not None and not self._admitted(msg):
+            return
         self._track(msg)
         if self.target_system is not None and (
                 msg.get_srcSystem() != self.target_system
@@ -331,8 +348,52 @@ class Transport:
         for h in self.handlers:
             try:
                 h(msg)
-            except (ValueError, TypeError, AttributeError, IndexError):
-                self.counters.rx_rejected += 1
+            except Exception as e:  # NaN input is the handlers' to count (rx_rejected): this is a bug
+                self._internal_error(f"the {msg.get_type()} handler", e)
+
+    def _internal_error(self, where: str, e: Exception) -> None:
+        """An exception our own receive code raised: counted (``internal_errors``) and said once
+        per place and kind through ``on_notice`` (with where it was raised), so a programming
+        error shows instead of passing for bad input. The receive thread keeps going: it also
+        carries the HEARTBEATs and ACKs a failsafe landing needs."""
+        self.counters.internal_errors += 1
+        key = (where, type(e).__name__)
+        if key in self._internal_said or self.refusals.notify is None:
+            return
+        self._internal_said.add(key)
+        frame = traceback.extract_tb(e.__traceback__)[-1]
+        try:
+            self.refusals.notify(f"internal error in {where}: {type(e).__name__}: {e} "
+                                 f"({os.path.basename(frame.filename)}:{frame.lineno}); this is a bug")
+        except Exception:  # a broken log sink must not take the receive thread down
+            pass
+
+    def _admitted(self, msg) -> bool:
+        """Whether a frame comes from the address taken for the vehicle; before one is (or once
+        it went quiet), the frame is evidence for :class:`PeerAdmission`, and the frame that makes
+        an address the vehicle's goes on."""
+        adm, addr = self.admission, self._framer.addr
+        if addr == adm.vehicle and not self._framer.vehicle_quiet():
+            return True
+        if addr == adm.vehicle:
+            adm.vehicle = None          # quiet: it may come back from another address
+        t = msg.get_type()
+        if t == "HEARTBEAT":
+            if msg.type in NOT_A_VEHICLE_TYPES or msg.autopilot == MAV_AUTOPILOT_INVALID or msg.get_srcSystem() == 0:
+                return False
+            adm.heartbeat(addr, msg)
+        else:
+            ok = coherent_state(msg)
+            if ok is not None:
+                adm.state(addr, msg, ok)
+        taken = adm.decide(addr)
+        if taken is None:
+            self.counters.unadmitted += 1
+            return False
+        self.target_system, self.target_component = taken.system_id, taken.component_id
+        if t != "HEARTBEAT" and taken.last_heartbeat is not None:
+            self._track(taken.last_heartbeat)      # the status from its newest HEARTBEAT
+        return True
 
     def _on_foreign(self) -> None:
         self.counters.wrong_address += 1
@@ -362,6 +423,9 @@ class Transport:
         entry = self._fast.get(fastpath.frame_msg_id(data))
         if entry is None or data[5] != self.target_system or data[6] != self.target_component or self._signed:
             return False       # not a hot message from our vehicle, or signing is on: pymavlink's
+        adm = self.admission
+        if adm is not None and self._framer.addr != adm.vehicle:
+            return False       # not (yet) from the address taken for the vehicle: admission's
         decoder, key, handler = entry
         decoded = decoder(data)
         if decoded is None:
@@ -375,8 +439,8 @@ class Transport:
             self._framer.vehicle_seen()       # as for any frame from the vehicle
         try:
             handler(decoded)
-        except (ValueError, TypeError, IndexError):
-            c.rx_rejected += 1
+        except Exception as e:  # as in _dispatch: a bug, not bad input
+            self._internal_error(f"the {key[3:]} handler", e)
         if self.on_frame is not None:
             with self._rx_pending_lock:
                 self._rx_pending.append((data, t_wall))
@@ -441,7 +505,7 @@ class Transport:
             raise NoHeartbeatError(
                 f"no HEARTBEAT from {who} on {self.url} within {timeout_s:g} s "
                 f"({self.counters.rx_messages} MAVLink messages, {self.counters.rx_bad} bad frames "
-                f"received){self.refusals.connect_hint()}. Check that the vehicle or simulator runs and sends to this address "
+                f"received){self.refusals.connect_hint()}{self.admission.hint() if self.admission else ''}. Check that the vehicle or simulator runs and sends to this address "
                 f"(PX4 SITL sends to 127.0.0.1:14540: use udpin:0.0.0.0:14540), and that no "
                 f"other program holds the port.")
         st = self.status()
