@@ -284,10 +284,24 @@ class LogData:
         return [n for n in self.columns if n.startswith(prefix)]
 
 
-def read_log(directory: str | Path) -> LogData:
-    """Read ``controller.csv``, ``events.csv`` and ``flight.json`` of a log directory. Rows with the
-    wrong number of cells (a line torn by a kill) are skipped and counted."""
+# Where `offboard demo` puts the flight's log inside its output folder.
+DEMO_FLIGHT_DIR = "flight"
+
+
+def find_log_dir(directory: str | Path) -> Path:
+    """The flight log directory ``directory`` names: itself, or the flight log inside a demo's
+    output folder (``demo-out/STAMP`` holds ``flight/controller.csv``)."""
     directory = Path(directory)
+    if not (directory / CSV_NAME).exists() and (directory / DEMO_FLIGHT_DIR / CSV_NAME).exists():
+        return directory / DEMO_FLIGHT_DIR
+    return directory
+
+
+def read_log(directory: str | Path) -> LogData:
+    """Read ``controller.csv``, ``events.csv`` and ``flight.json`` of a log directory (or of the
+    flight inside a demo's output folder, :func:`find_log_dir`). Rows with the wrong number of
+    cells (a line torn by a kill) are skipped and counted."""
+    directory = find_log_dir(directory)
     path = directory / CSV_NAME
     if not path.exists():
         raise FileNotFoundError(f"{path}: no controller log here (is {directory} a flight log directory?)")

@@ -15,8 +15,15 @@ import numpy as np
 from .logs import FlightSummary, LogData, read_log, summarize
 
 MIN_POSITION_SPAN_M = 0.5
-PHASE_COLORS = ("#e8f0fe", "#fef7e0", "#e6f4ea", "#fce8e6", "#f3e8fd", "#e0f7fa", "#f1f3f4", "#fff3e0",
-                "#e8eaf6", "#f9fbe7", "#efebe9", "#fce4ec")
+# One hue per flight phase, by name (the same phase has the same shade in every report), from
+# matplotlib's tab10: ten hues no two of which look alike once pale. Unknown phases take grey.
+PHASE_HUES = {"prestream": "tab:gray", "arm": "tab:olive", "offboard": "tab:cyan", "takeoff": "tab:orange",
+              "track": "tab:blue", "land": "tab:green", "touchdown": "tab:purple", "disarm": "tab:red",
+              "done": "tab:brown"}
+PHASE_ALPHA = 0.16
+# The attitude channel is drawn as its mean over this window (s) over the raw steps, faint: at
+# 250 Hz the estimate noise through the rate gains makes each step's command a band of noise.
+SMOOTH_WINDOW_S = 0.2
 
 
 def plot_flight(log_dir: str | Path, out_png: str | Path, phases: Sequence[str] | None = None) -> FlightSummary:
@@ -57,8 +64,7 @@ def render(data: LogData, summary: FlightSummary, out_png: Path) -> None:
         ax.set_xlabel("t (s)")
         ax.grid(True, alpha=0.3)
         for i, (name, a, b) in enumerate(spans):
-            ax.axvspan(a, b, color=PHASE_COLORS[_phase_index(spans, name) % len(PHASE_COLORS)], zorder=0,
-                       label=None)
+            ax.axvspan(a, b, color=phase_color(name), alpha=PHASE_ALPHA, lw=0, zorder=0, label=None)
         time_axes.append(ax)
         return ax
 
@@ -153,10 +159,17 @@ def _attitude_channel(ax, t, c, meta, limits) -> None:
     if "Mx" in names:
         peak = max(float(np.nanmax(np.abs(c[col]))) for col in ("sp_roll", "sp_pitch", "sp_yaw"))
         shown = peak > 0.25
+        smooth_peak = 0.0
         ax.set_title("torques sent, normalized " + ("(dotted: limits +-1)" if shown else
                      f"(peak {peak:.3f}; limits +-1 off scale)"), fontsize=10)
         for col, label, color in (("sp_roll", "roll", "C0"), ("sp_pitch", "pitch", "C1"), ("sp_yaw", "yaw", "C2")):
-            ax.plot(t, c[col], color=color, lw=0.9, label=label)
+            ax.plot(t, c[col], color=color, lw=0.4, alpha=0.12)
+            mean = moving_mean(t, c[col], SMOOTH_WINDOW_S)
+            ax.plot(t, mean, color=color, lw=1.2, label=label)
+            smooth_peak = max(smooth_peak, float(np.nanmax(np.abs(mean))))
+        if not shown and smooth_peak > 0:     # scale to the means: the raw band runs off the panel
+            ax.set_ylim(-2.0 * smooth_peak, 2.0 * smooth_peak)
+        ax.set_xlabel(f"t (s); lines: {SMOOTH_WINDOW_S:g} s mean, faint: each step")
         if shown:
             for s in (1, -1):
                 ax.axhline(s, color="r", ls=":", lw=1.0)
@@ -218,12 +231,27 @@ def _phase_spans(t: np.ndarray, phase: np.ndarray) -> list[tuple[str, float, flo
     return spans
 
 
-def _phase_index(spans, name: str) -> int:
-    order = []
-    for n, _, _ in spans:
-        if n not in order:
-            order.append(n)
-    return order.index(name)
+def phase_color(name: str) -> str:
+    """The shading hue of a flight phase (``PHASE_HUES``; grey for a phase it does not know)."""
+    return PHASE_HUES.get(name, "tab:gray")
+
+
+def moving_mean(t_s: np.ndarray, y: np.ndarray, window_s: float) -> np.ndarray:
+    """``y`` averaged over a centred window of ``window_s`` seconds of ``t_s`` (NaN-free input
+    steps only; the window shrinks at the ends)."""
+    y = np.asarray(y, dtype=float)
+    if len(y) < 3:
+        return y.copy()
+    dt = float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.0
+    n = max(1, int(round(window_s / dt))) if dt > 0 else 1
+    good = np.isfinite(y)
+    csum = np.concatenate([[0.0], np.cumsum(np.where(good, y, 0.0))])
+    ccount = np.concatenate([[0], np.cumsum(good)])
+    i = np.arange(len(y))
+    lo, hi = np.clip(i - n // 2, 0, len(y)), np.clip(i + n // 2 + 1, 0, len(y))
+    count = ccount[hi] - ccount[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, (csum[hi] - csum[lo]) / count, np.nan)
 
 
 def _phase_legend(fig, spans) -> None:
@@ -235,8 +263,8 @@ def _phase_legend(fig, spans) -> None:
             seen.append(n)
     if not seen:
         return
-    handles = [mpatches.Patch(facecolor=PHASE_COLORS[i % len(PHASE_COLORS)], edgecolor="0.6", label=n)
-               for i, n in enumerate(seen)]
+    handles = [mpatches.Patch(facecolor=phase_color(n), alpha=PHASE_ALPHA, edgecolor="0.6", label=n)
+               for n in seen]
     fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.95), ncol=len(seen), fontsize=9,
                frameon=False, title="phases:", title_fontsize=9, alignment="left")
 

@@ -67,12 +67,22 @@ def load_key(path: str | Path | None = None, env: str = KEY_ENV) -> bytes | None
 
 def write_new_key(path: str | Path, force: bool = False) -> None:
     """Write a fresh random key to ``path`` with mode 0600, created that way (no window where
-    the key is readable), and atomically: a reader sees no key or the whole key."""
-    path = Path(path)
+    the key is readable), and atomically: a reader sees no key or the whole key. A missing
+    folder is made (mode 0700, as for ~/.ssh): ``~/.config/quad/link.key`` on a fresh machine."""
+    path = Path(path).expanduser()
     if path.exists() and not force:
         raise SigningKeyError(f"{path}: exists; pass --force to replace it (both ends need the new key)")
+    if path.is_dir():
+        raise SigningKeyError(f"{path}: is a folder; name the key file, e.g. {path / 'link.key'}")
+    try:
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError as e:
+        raise SigningKeyError(f"{path}: cannot make its folder {path.parent}: {e.strerror}") from None
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError as e:    # name the file asked for, not the temporary one beside it
+        raise SigningKeyError(f"{path}: cannot write in {path.parent}: {e.strerror}") from None
     try:
         with os.fdopen(fd, "w") as f:
             f.write(secrets.token_bytes(KEY_BYTES).hex() + "\n")

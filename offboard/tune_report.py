@@ -45,6 +45,7 @@ def design_json(config: Config, d: Design) -> dict[str, Any]:
         "K": [[float(x) for x in row] for row in d.K],
         "u_trim": [float(x) for x in d.u_trim],
         "poles": [_pole(p) for p in d.poles],
+        "poles_plane": "z" if d.discrete else "s",
         "controllable": d.controllability.controllable,
         "controllability_rank": d.controllability.rank,
         "uncontrollable_directions": [dict(x) for x in d.controllability.lost_directions],
@@ -63,24 +64,62 @@ def _fmt_pole(p: complex) -> str:
     return f"{p.real:.4g}{p.imag:+.4g}i"
 
 
+def second_order_overshoot_pct(zeta: float) -> float:
+    """A pure second-order loop's step overshoot (%) for damping ratio ``zeta``."""
+    if not math.isfinite(zeta) or zeta >= 1.0:
+        return 0.0
+    return 100.0 * math.exp(-math.pi * zeta / math.sqrt(1.0 - zeta * zeta))
+
+
+# Overshoot this many points above what the slowest mode's zeta predicts gets the table's mark:
+# the zero of an integral state, or a faster mode, shapes the step too.
+OVERSHOOT_MARK_POINTS = 2.0
+
+
+def flown_gains(d: Design, loop: LoopReport) -> np.ndarray:
+    """The gains the full K flies on ``loop``'s states through ``loop``'s input row."""
+    row = d.input_order.index(loop.input)
+    return np.array([d.K[row, d.state_order.index(s)] if s in d.state_order else math.nan
+                     for s in loop.states])
+
+
 def design_table(config: Config, d: Design) -> str:
+    plane = "z-plane" if d.discrete else "s-plane"
     lines = [f"{config.path}: {config.raw['vehicle'].get('name', '') or 'vehicle'}, design {d.kind}"
              f"{' (stored gains)' if d.from_gains else ''}, loop {d.rate_hz:g} Hz"
              f"{f', discrete dt {d.dt_s * 1e3:g} ms' if d.discrete else ''}",
              f"  {d.controllability.describe()}", ""]
     hdr = f"  {'loop':<13}{'states':<24}{'input':<6}{'zeta':>6}{'wn rad/s':>10}{'tau s':>8}" \
-          f"{'overshoot':>10}{'settle s':>9}  poles"
+          f"{'overshoot':>10}{'settle s':>9}  poles ({plane})"
     lines += [hdr, "  " + "-" * (len(hdr) + 8)]
+    marked = False
     for name, loop in d.loops.items():
         poles = ", ".join(_fmt_pole(complex(p)) for p in loop.poles)
+        mark = " "
+        if (math.isfinite(loop.overshoot_pct)
+                and loop.overshoot_pct > second_order_overshoot_pct(loop.zeta) + OVERSHOOT_MARK_POINTS):
+            mark, marked = "*", True
         lines.append(f"  {name:<13}{' '.join(loop.states):<24}{loop.input:<6}{_fmt(loop.zeta, '.3f'):>6}"
                      f"{_fmt(loop.wn_rad_s):>10}{_fmt(loop.dominant.tau_s):>8}"
-                     f"{_fmt(loop.overshoot_pct, '.1f') + ' %':>10}{_fmt(loop.settling_s):>9}  {poles}")
+                     f"{_fmt(loop.overshoot_pct, '.1f') + ' %':>10}{mark}{_fmt(loop.settling_s):>8}  {poles}")
+    lines.append("  zeta, wn, tau: the loop's slowest mode; overshoot, settle: its closed-loop step response")
+    if marked:
+        lines.append("  * more overshoot than the slowest mode's zeta gives: the integral state's zero or a "
+                     "faster mode shapes the step")
+    if d.discrete:
+        lines.append("  poles are z-plane eigenvalues (|z| < 1 is stable); s = ln(z) / dt gives zeta and wn")
     lines += ["", "  loop gains (u = u_trim - K e):"]
     for name, loop in d.loops.items():
         gains = "  ".join(f"{s}={k:.5g}" for s, k in zip(loop.states, loop.K))
         lines.append(f"    {name:<13}{loop.input:<4} {gains}")
-    lines += ["", f"  K ({len(d.input_order)} x {len(d.state_order)}), rows {' '.join(d.input_order)}:",
+        flown = flown_gains(d, loop)
+        if not np.allclose(flown, loop.K, rtol=1e-9, atol=0.0):
+            owner = next((n for n, other in d.loops.items() if n != name and other.input == loop.input
+                          and np.allclose(flown_gains(d, other), other.K, rtol=1e-9, atol=0.0)), None)
+            flies = "  ".join(f"{s}={k:.5g}" for s, k in zip(loop.states, flown))
+            lines.append(f"    {'':<13}{'':<4} (this loop alone; K flies {flies}"
+                         f"{f', the {owner} row' if owner else ''})")
+    lines += ["", f"  K ({len(d.input_order)} x {len(d.state_order)}), rows {' '.join(d.input_order)} (the gains flown):",
               "    " + "".join(f"{s:>11}" for s in d.state_order)]
     for name, row in zip(d.input_order, d.K):
         lines.append(f"  {name:<4}" + "".join(f"{x:>11.4g}" for x in row))

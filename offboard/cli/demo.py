@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from ..config import ConfigError
+from ..logs import DEMO_FLIGHT_DIR
 from .run import add_flight_arguments, fly, setup_flight
 
 DESCRIPTION = """\
@@ -168,13 +169,13 @@ def main(args) -> int:
         if sim.proc.poll() is not None:
             raise ConfigError(args.config, "", f"the simulator exited at once ({sim.proc.returncode}); "
                               f"see {out / 'sim.log'}")
-        result = fly(setup, connect, args.link, out / "flight", sync_state)
+        result = fly(setup, connect, args.link, out / DEMO_FLIGHT_DIR, sync_state)
     finally:
         rc = sim.stop()
     last = sim.last or {}
     (out / "sim-status.jsonl").write_text("".join(json.dumps(d) + "\n" for d in sim.lines), encoding="utf-8")
     crashed = bool(last.get("crashed"))
-    report = make_report(out / "flight", out / "report.png")
+    report = make_report(out / DEMO_FLIGHT_DIR, out / "report.png")
     line = summary_line(result, setup, args.link, report)
     ok = result.exit_code == 0 and result.in_envelope and not crashed
     if args.json:

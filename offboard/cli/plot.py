@@ -9,10 +9,11 @@ from pathlib import Path
 EXAMPLES = """\
 examples:
   offboard plot logs/flight-20260101-120000 --out report.png
-  offboard plot demo-out/20260101-120000/logs --out fig8.png --phase track
+  offboard plot demo-out/20260101-120000 --out fig8.png --phase track
   offboard plot LOG_DIR --out report.png --json | jq .rms_position_error_m
 
-LOG_DIR is what `offboard run` or `offboard demo` wrote: controller.csv (one row per control
+LOG_DIR is what `offboard run` wrote (logs/flight-...) or the folder `offboard demo` printed
+(demo-out/..., whose flight/ subfolder is the log): controller.csv (one row per control
 step), flight.tlog (every MAVLink frame, for mavlogdump.py), events.csv and flight.json.
 The picture: north, east and altitude against their reference, the 3-D path, attitude with the
 feedforward tilt and the tilt limit, position error, thrust and the attitude-channel commands
@@ -27,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Draw the flight report of a log directory and print a one-line summary "
                                    "of tracking error and loop timing.",
                        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("log_dir", metavar="LOG_DIR", help="flight log directory (holds controller.csv)")
+    p.add_argument("log_dir", metavar="LOG_DIR", help="flight log directory (holds controller.csv), or a demo's output folder")
     p.add_argument("--out", metavar="PNG", help="where to write the picture (default: LOG_DIR/report.png)")
     p.add_argument("--phase", action="append", default=[], metavar="NAME",
                    help="summarize only the steps of this flight phase (takeoff, track, land...); repeatable. "
