@@ -96,11 +96,21 @@ def _sysid(s: str) -> int:
     return v
 
 
+def _mavlink_url(text: str) -> str:
+    """A connection string the endpoints can open (one line saying what is wrong if not)."""
+    from offboard.connection import ConnectionStringError, parse_connection
+    try:
+        parse_connection(text)
+    except ConnectionStringError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sim-bridge", description=DESCRIPTION, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", required=True, metavar="FILE", help="vehicle file (TOML), e.g. configs/x500.toml")
-    p.add_argument("--mavlink", action="append", metavar="URL",
+    p.add_argument("--mavlink", action="append", metavar="URL", type=_mavlink_url,
                    help="pymavlink connection string, repeatable; the first one REPLACES the defaults "
                         "(udpout:127.0.0.1:14540 and udpout:127.0.0.1:14550)")
     clk = p.add_mutually_exclusive_group()

@@ -169,6 +169,15 @@ def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str) -> None:
         raise ConfigError(cfg.path, "flight.trajectory_options", f"trajectory {trajectory!r}: {e}") from None
 
 
+def check_connect(connect: str, baud: int = 57600) -> None:
+    """A connection string that names a link (a missing serial device too): ConfigError, exit 2."""
+    from ..connection import ConnectionStringError, parse_connection
+    try:
+        parse_connection(connect, baud)
+    except ConnectionStringError as e:
+        raise ConfigError("--connect", "", str(e)) from None
+
+
 def default_log_dir() -> Path:
     return Path("logs") / time.strftime("flight-%Y%m%d-%H%M%S")
 
@@ -185,6 +194,7 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
     from ..signing import key_fingerprint
 
     link_kwargs = dict(link_kwargs or {})
+    check_connect(connect, link_kwargs.get("baud", 57600))
     key = link_kwargs.get("signing_key")
     say_echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     log = FlightLog(log_dir, controller=setup.controller,

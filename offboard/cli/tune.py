@@ -5,7 +5,9 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
+from pathlib import Path
 from typing import Any
 
 from ..config import (DESIGN_KINDS, INPUT_NAMES, INTEGRAL_NAMES, POLE_LOOPS, STATE_NAMES, Config,
@@ -108,6 +110,15 @@ def apply_overrides(config: Config, args: argparse.Namespace) -> Config:
     return dataclasses.replace(config, controller=dataclasses.replace(c, **changes))
 
 
+def check_output_file(path: str, flag: str) -> None:
+    """An output file whose folder exists and is writable (ConfigError naming the flag if not)."""
+    folder = Path(path).expanduser().resolve().parent
+    if not folder.is_dir():
+        raise ConfigError(path, flag, f"the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise ConfigError(path, flag, f"the folder {folder} is not writable")
+
+
 def run(args: argparse.Namespace) -> int:
     # The algebra (python-control, scipy) is imported here, not at start-up: `offboard --help`
     # and the other subcommands should not wait for it.
@@ -116,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
     from ..tune_report import analysis, analysis_table, design_json, design_table
 
     config = apply_overrides(load_config(args.config), args)
+    if args.plot:
+        check_output_file(args.plot, "--plot")
     d = design_from_config(config)
     initial = _pairs("initial", args.initial, d.state_order, config) if args.initial else {}
     result = design_json(config, d)
@@ -123,7 +136,12 @@ def run(args: argparse.Namespace) -> int:
         result["analysis"] = analysis(d, initial)
     if args.plot:
         from ..tune_plot import plot_design
-        plot_design(d, args.plot, title=f"{config.path.name}: {d.kind}")
+        print(f"offboard tune: drawing the step responses and pole map to {args.plot} ...",
+              file=sys.stderr, flush=True)
+        try:
+            plot_design(d, args.plot, title=f"{config.path.name}: {d.kind}")
+        except OSError as e:
+            raise ConfigError(args.plot, "--plot", f"cannot write: {e.strerror}") from None
         result["plot"] = args.plot
     if args.write:
         write_gains(config, d)

@@ -15,6 +15,7 @@ from typing import Any, Callable, Protocol
 
 from ..state import Setpoint
 from .assembler import StateSample
+from ..connection import normalize_url
 from .px4 import Px4Mode, ack_name, refusal_hint
 
 BACKENDS = ("pymavlink", "mavsdk")
@@ -155,16 +156,6 @@ class Link(Protocol):
         """Ask the vehicle to hold position by itself (AUTO.LOITER)."""
 
     def close(self) -> None: ...
-
-
-def normalize_url(url: str) -> str:
-    """Accept MAVSDK-style ``udpin://host:port`` as well as pymavlink's ``udpin:host:port``."""
-    for scheme in ("udpin", "udpout", "udp", "tcpin", "tcp", "serial"):
-        prefix = f"{scheme}://"
-        if url.startswith(prefix):
-            rest = url[len(prefix):]
-            return rest if scheme == "serial" else f"{scheme}:{rest}"
-    return url
 
 
 def open_link(backend: str, url: str, on_frame: FrameSink | None = None, **kwargs) -> Link:
