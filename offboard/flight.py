@@ -43,7 +43,7 @@ from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat
 from .link import CommandResult, Link, LinkError, NoHeartbeatError
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
-from .link.px4 import ACK_TEMPORARILY_REJECTED, OFFBOARD
+from .link.px4 import ACK_TEMPORARILY_REJECTED, OFFBOARD, ack_name
 from .loop import GarbageOffPath, LoopStats, Pacer
 from .state import AttitudeSetpoint, Setpoint
 from .trajectory import Reference
@@ -492,6 +492,11 @@ class Flight:
 
     def _refused(self, res: CommandResult, doing: str) -> None:
         st = self.link.status()
+        if st is not None and st.signed and self.link.counters.signing is None:
+            # A signing vehicle denies every unsigned command: its pre-arm state is not the reason.
+            raise _Stop(ExitReason.REFUSED, f"{doing}: {ack_name(res.result)}: the vehicle signs its MAVLink "
+                        "and refuses unsigned commands; this controller does not sign: give it the "
+                        "vehicle's key with --signing-key FILE (or --signing with $MAVLINK_SIGNING_KEY)")
         said = f"; the vehicle said: {st.last_text!r}" if st and st.last_text else ""
         raise _Stop(ExitReason.REFUSED, f"{doing}: {res.describe()}{said}")
 

@@ -44,7 +44,8 @@ def register(subparsers) -> None:
     p.add_argument("--px4-ports", action="store_true",
                    help="use PX4 SITL's ports (the sim sends to 14540 and 14550) instead of free ones")
     clock = p.add_mutually_exclusive_group()
-    clock.add_argument("--speed", type=float, help="simulate N times faster than real time")
+    clock.add_argument("--speed", type=positive_speed, metavar="N",
+                       help="simulate N times faster than real time (N > 0; 1 = real time, 0.5 = half speed)")
     clock.add_argument("--lockstep", action="store_true",
                        help="advance the simulation one step per setpoint (as fast as possible)")
     p.add_argument("--seed", type=int, default=0, help="simulator noise seed (default 0)")
@@ -54,6 +55,17 @@ def register(subparsers) -> None:
                    help="how to start the simulator (default: this Python's -m sim_bridge)")
     add_flight_arguments(p)
     p.set_defaults(func=main, trajectory=None)
+
+
+def positive_speed(text: str) -> float:
+    """--speed N: a finite number > 0 (argparse says what is wrong otherwise)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be > 0 (1 = real time), got {text}")
+    return v
 
 
 def free_udp_port() -> int:
@@ -92,6 +104,30 @@ class SimProcess:
                     self.lines.append(json.loads(line))
                 except ValueError:
                     pass
+
+    def wait_running(self, timeout_s: float = SIM_START_TIMEOUT_S) -> float:
+        """Block until the simulator prints its first status line (it runs) and return the wall
+        time it took; raise RuntimeError with its last stderr line if it exits first or takes
+        longer than ``timeout_s``."""
+        t0 = time.monotonic()
+        while not self.lines:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the simulator exited at once (status {self.proc.returncode}): "
+                                   f"{self.last_error_line() or 'no message'}")
+            if time.monotonic() - t0 > timeout_s:
+                raise RuntimeError(f"the simulator printed no status within {timeout_s:g} s")
+            time.sleep(0.02)
+        return time.monotonic() - t0
+
+    def last_error_line(self) -> str:
+        """The last line the simulator wrote to its stderr log."""
+        self._err.flush()
+        try:
+            text = Path(self._err.name).read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return ""
+        lines = [line for line in text.splitlines() if line.strip()]
+        return lines[-1] if lines else ""
 
     @property
     def last(self) -> dict | None:
@@ -161,14 +197,21 @@ def main(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     port = None if args.px4_ports else free_udp_port()
     connect = "udpin:0.0.0.0:14540" if args.px4_ports else f"udpin:127.0.0.1:{port}"
+    def say(line: str) -> None:      # progress on stderr, as the flight's own lines
+        print(f"offboard demo: {line}", file=sys.stderr, flush=True)
+    say(f"starting the simulator ({'PX4 SITL ports' if args.px4_ports else f'UDP port {port}'}, "
+        f"{'lockstep' if args.lockstep else f'speed x{args.speed:g}' if args.speed else 'real time'}); "
+        f"output in {out}")
     sim = SimProcess(sim_argv(args, args.config, port), out / "sim.log")
     # Faster than real time, a fixed wall-clock rate would be a slower rate on the vehicle's clock:
     # step once per fresh state instead.
     sync_state = args.sync == "state" or bool(args.lockstep) or bool(args.speed)
     try:
-        if sim.proc.poll() is not None:
-            raise ConfigError(args.config, "", f"the simulator exited at once ({sim.proc.returncode}); "
-                              f"see {out / 'sim.log'}")
+        try:
+            took = sim.wait_running()
+        except RuntimeError as e:
+            raise ConfigError(args.config, "", f"{e} (see {out / 'sim.log'})") from None
+        say(f"simulator running after {took:.1f} s; flying {setup.trajectory} in {setup.mode} mode")
         result = fly(setup, connect, args.link, out / DEMO_FLIGHT_DIR, sync_state)
     finally:
         rc = sim.stop()

@@ -125,6 +125,27 @@ class FlightSetup:
     trajectory: str
     rate_hz: float
     controller: object
+    gains: str = ""          # which gains fly: the stored [gains] table or a fresh design, and why
+
+
+def gains_in_use(cfg: Config, design) -> str:
+    """One line naming the gains that fly: the file's stored [gains] table, or a design made now
+    (and why a stored table is not used: stale, another kind)."""
+    if design.from_gains:
+        return (f"gains: the stored [gains] table of {cfg.path} ({design.kind}, written by offboard tune "
+                "--write); delete the table to design anew")
+    g = cfg.gains
+    if not g:
+        return f"gains: designed now ({design.kind}, from [controller]); offboard tune --write stores them"
+    from ..design import vehicle_fingerprint
+    if g.get("vehicle_hash") != vehicle_fingerprint(cfg.raw["vehicle"]):
+        why = "stale: [vehicle] changed since they were written"
+    elif g.get("design") != design.kind:
+        why = f"they are a {g.get('design')} design, this flight flies {design.kind}"
+    else:
+        why = f"written for another loop rate or state order (rate_hz {g.get('rate_hz')})"
+    return (f"gains: designed now ({design.kind}); the stored [gains] table of {cfg.path} is NOT used, "
+            f"{why}; rerun offboard tune --write to store new ones")
 
 
 def setup_flight(args) -> FlightSetup:
@@ -156,7 +177,7 @@ def setup_flight(args) -> FlightSetup:
                           "(MAVSDK reads the socket on its own thread); set it to 0 or drop --busy-poll-us")
     trajectory = args.trajectory or fc.trajectory
     check_trajectory(cfg, fc, trajectory)
-    return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller)
+    return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller, gains_in_use(cfg, design))
 
 
 def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str) -> None:
@@ -197,10 +218,11 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
     check_connect(connect, link_kwargs.get("baud", 57600))
     key = link_kwargs.get("signing_key")
     say_echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
+    say_echo(f"offboard: {setup.gains}")
     log = FlightLog(log_dir, controller=setup.controller,
                     meta={"config": str(setup.cfg.path), "connect": connect, "link": backend,
                           "trajectory": setup.trajectory, "sync": "state" if sync_state else "timer",
-                          "busy_poll_us": setup.fc.busy_poll_us,
+                          "busy_poll_us": setup.fc.busy_poll_us, "gains": setup.gains,
                           "signing": key_fingerprint(key) if key else "off"})
     del key
     t_log0 = time.monotonic()

@@ -63,6 +63,7 @@ class VehicleStatus:
     heartbeat_age_s: float
     landed_state: int | None = None      # MAV_LANDED_STATE: 1 on ground, 2 in air, 4 landing
     last_text: str = ""                  # newest STATUSTEXT, for error messages
+    signed: bool = False                 # the vehicle's HEARTBEAT carries a MAVLink 2 signature
 
 
 @dataclass

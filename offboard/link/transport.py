@@ -72,6 +72,7 @@ class Transport:
         self._status_cache: tuple | None = None
         self._landed_state: int | None = None
         self._last_text = ""
+        self._vehicle_signs = False
         self.heartbeat_enabled = True
         # Signing and peer filtering (offboard.link.trust): refusals counted, reported <= 1/s.
         self._signing_key = signing_key
@@ -387,6 +388,9 @@ class Transport:
                 self.target_component = msg.get_srcComponent()
             if not self.from_vehicle(msg):
                 return
+            buf = msg.get_msgbuf()
+            # MAVLink 2 frame (magic 0xFD) with MAVLINK_IFLAG_SIGNED in its incompat flags
+            self._vehicle_signs = len(buf) > 2 and buf[0] == 0xFD and bool(buf[2] & 0x01)
             with self._status_lock:
                 self._last_hb, self._last_hb_t = msg, time.monotonic()
             self._hb_event.set()
@@ -422,7 +426,7 @@ class Transport:
             self._status_cache = cache
         _, sysid, compid, mode, armed, system_status = cache
         return VehicleStatus(sysid, compid, mode, armed, system_status, time.monotonic() - t,
-                             self._landed_state, self._last_text)
+                             self._landed_state, self._last_text, self._vehicle_signs)
 
 
 ACK_TIMEOUT_S = 1.0
