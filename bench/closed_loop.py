@@ -28,7 +28,7 @@ from offboard.config import load_config
 from offboard.design import design_from_config
 from offboard.model import STATE_ORDER, Mixer, QuadModel
 
-from .common import parser, summarize, table, write_result
+from .common import parser, progress, summarize, table, write_result
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "x500.toml"
 DT_S = 1e-3
@@ -111,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     project(cfg, law, 0.01)
     python_control(cfg, law, 0.01)   # warm imports
     t_proj, t_ct, diffs = [], [], []
-    for _ in range(runs):
+    for run in range(runs):
+        progress(f"closed_loop run {run + 1}/{runs}: {duration_s:g} s, ours and python-control's")
         tp, zp = project(cfg, law, duration_s)
         tc, zc = python_control(cfg, law, duration_s)
         t_proj.append(tp)
@@ -130,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
               "solve_ivp": {"method": "RK45", "rtol": RTOL, "atol": ATOL},
               "project_s": summarize(t_proj), "python_control_s": summarize(t_ct), "ratio": summarize(ratios),
               "max_difference": worst, "final_state": final}
-    path = write_result("closed_loop", result, args.out)
+    path = write_result("closed_loop", result, args.out, args.smoke)
     print(f"\nwrote {path}")
     return 0
 

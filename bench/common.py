@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import sys
+import tempfile
 import time
 from importlib import metadata
 from pathlib import Path
@@ -14,6 +15,9 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 RESULTS_DIR = Path("bench/results")
+# A --smoke run checks that a benchmark works; its figures mean nothing and must not replace the
+# committed results: without --out it writes here.
+SMOKE_DIR = Path(tempfile.gettempdir()) / "quad-offboard-bench-smoke"
 PACKAGES = ("numpy", "scipy", "control", "pymavlink", "mavsdk", "quad-offboard")
 
 
@@ -92,13 +96,24 @@ def parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--smoke", action="store_true", help="a run of seconds that checks the benchmark works")
     p.add_argument("--out", type=Path, default=None, metavar="FILE.json",
-                   help=f"where to write the JSON (default {RESULTS_DIR}/NAME.json)")
+                   help=f"where to write the JSON (default {RESULTS_DIR}/NAME.json; with --smoke "
+                        f"{SMOKE_DIR}/NAME.json, so a smoke run never replaces the committed results)")
     return p
 
 
-def write_result(name: str, result: dict[str, Any], out: Path | None) -> Path:
+def progress(line: str) -> None:
+    """A progress line on stderr (the table and the JSON path go to stdout)."""
+    print(f"bench: {line}", file=sys.stderr, flush=True)
+
+
+def result_path(name: str, out: Path | None, smoke: bool) -> Path:
+    """Where a benchmark's JSON goes: ``out``, else the committed results (a smoke run: SMOKE_DIR)."""
+    return out or (SMOKE_DIR if smoke else RESULTS_DIR) / f"{name}.json"
+
+
+def write_result(name: str, result: dict[str, Any], out: Path | None, smoke: bool) -> Path:
     """Write the benchmark's JSON (with the machine's description) atomically; return its path."""
-    path = out or RESULTS_DIR / f"{name}.json"
+    path = result_path(name, out, smoke)
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"benchmark": name, "machine": machine_info(), **result}
     tmp = path.with_suffix(path.suffix + ".tmp")

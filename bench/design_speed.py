@@ -13,7 +13,7 @@ from pathlib import Path
 from offboard.config import DESIGN_KINDS, load_config
 from offboard.design import design
 
-from .common import parser, summarize, table, write_result
+from .common import parser, progress, summarize, table, write_result
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "x500.toml"
 
@@ -37,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = 1 if args.smoke else 7
     rows = []
     for i, kind in enumerate(DESIGN_KINDS):
+        progress(f"design_speed {i + 1}/{len(DESIGN_KINDS)}: {kind}")
         in_process_s(kind)  # warm imports and caches once
         # The smoke form starts one `offboard tune` process, not one per kind.
         proc = summarize(process_wall_s(kind) for _ in range(runs if not args.smoke or i == 0 else 0))
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     print(table(rows, [("design", "design", "s"), ("process_p50_s", "offboard tune p50 (s)", ".3f"),
                        ("process_max_s", "max (s)", ".3f"), ("design_p50_ms", "design() p50 (ms)", ".2f"),
                        ("design_max_ms", "max (ms)", ".2f")]))
-    path = write_result("design_speed", {"config": str(CONFIG.name), "runs": runs, "rows": rows}, args.out)
+    path = write_result("design_speed", {"config": str(CONFIG.name), "runs": runs, "rows": rows}, args.out, args.smoke)
     print(f"\nwrote {path}")
     return 0
 

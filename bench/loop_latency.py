@@ -46,7 +46,7 @@ import tomlkit
 
 from offboard.cli.demo import free_udp_port
 
-from .common import RESULTS_DIR, cpu_steal, parser, steal_percent, summarize, table, write_result
+from .common import RESULTS_DIR, cpu_steal, parser, progress, steal_percent, summarize, table, write_result
 from .vehicle import BenchVehicle, match_by_stamp, match_by_tag, match_latest_before, states_in_window
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -224,8 +224,9 @@ def main(argv: list[str] | None = None) -> int:
         rows, plot_samples = [], {}
         for rate in args.rates:
             runs: dict[str, list[dict]] = {c: [] for c in args.contenders}
-            for _ in range(args.runs):        # interleaved, so drift in the machine hits all alike
+            for run in range(args.runs):      # interleaved, so drift in the machine hits all alike
                 for c in args.contenders:
+                    progress(f"loop_latency {rate:g} Hz, run {run + 1}/{args.runs}: {c} ({args.duration:g} s)")
                     runs[c].append(run_one(c, rate, args.duration, args.warmup, workdir, args.busy_poll_us))
             for c in args.contenders:
                 rows.append(pooled(runs[c]))
@@ -261,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
                                   "x500, still vehicle); setpoints while armed in OFFBOARD",
               "runs": args.runs, "duration_s": args.duration, "warmup_s": args.warmup,
               "smoke": args.smoke, "rows": rows}
-    path = write_result("loop_latency", result, args.out)
+    path = write_result("loop_latency", result, args.out, args.smoke)
     if plot_samples:
         png = args.plot or (path.parent / "latency.png")
         plot(plot_samples, max(args.rates), png)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import parser, proc_stat_cpus, summarize, table, write_result
+from .common import parser, proc_stat_cpus, progress, summarize, table, write_result
 from .loop_latency import ROOT, bench_config, contender_argv, free_udp_port
 from .vehicle import BenchVehicle
 
@@ -59,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.smoke:
         args.duration = 2.0
+    progress(f"loop_steadiness: {args.link} at {args.rate:g} Hz for {args.duration:g} s")
     workdir = Path(tempfile.mkdtemp(prefix="bench-steady-"))
     try:
         config = bench_config(workdir)
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     title = f"{args.duration:g} s at {args.rate:g} Hz ({args.link}" + (
         f", busy poll {args.busy_poll_us:g} µs)" if args.busy_poll_us else ")")
     print(table(rows, [("k", title, "s"), ("v", "", ".1f")]))
-    path = write_result("loop_steadiness", out, args.out)
+    path = write_result("loop_steadiness", out, args.out, args.smoke)
     print(f"\nwrote {path}")
     return 0
 

@@ -33,7 +33,7 @@ from offboard.model import Mixer  # noqa: E402
 
 from offboard.cli.demo import free_udp_port
 
-from .common import parser, summarize, table, write_result  # noqa: E402
+from .common import parser, progress, summarize, table, write_result  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "configs" / "x500.toml"
@@ -147,7 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     n_steps, runs, launches, hover_s, takeoff_m = ((5_000, 2, 1, 0.5, 0.5) if args.smoke
                                                    else (50_000, 7, 5, 10.0, 2.0))
     plant_steps_per_s(1000)   # warm the imports
+    progress(f"sim_speed: {runs} x {n_steps} plant steps")
     steps = summarize(plant_steps_per_s(n_steps) for _ in range(runs))
+    progress(f"sim_speed: {launches} simulator launch(es), then a hover flight")
     launch = [launch_times() for _ in range(launches)]
     hb = summarize(x["first_heartbeat_s"] for x in launch if x["first_heartbeat_s"] is not None)
     arm = summarize(x["armable_s"] for x in launch if x["armable_s"] is not None)
@@ -171,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
               "takeoff_altitude_m": takeoff_m,
               "plant_steps_per_s": steps, "first_heartbeat_s": hb, "armable_s": arm, "launches": launch,
               "lockstep": lock}
-    path = write_result("sim_speed", result, args.out)
+    path = write_result("sim_speed", result, args.out, args.smoke)
     print(f"\nwrote {path}")
     return 0
 

@@ -133,10 +133,12 @@ class MavsdkLink:
         cfg.component_id = MAV_COMP_ID_ONBOARD_COMPUTER
         self.transport.open()
         self._mavsdk = Mavsdk(cfg)
+        # Subscribe before the connection exists: MAVSDK sends its first HEARTBEAT as soon as
+        # the raw connection is added, and with no subscriber yet it logs "Sending message failed".
+        self._mavsdk.subscribe_raw_bytes_to_be_sent(self._outgoing)
         result = self._mavsdk.add_any_connection("raw://")
         if result != ConnectionResult.SUCCESS:
             raise LinkError(f"MAVSDK refused its raw:// connection: {result!r}")
-        self._mavsdk.subscribe_raw_bytes_to_be_sent(self._outgoing)
         st = self.transport.wait_heartbeat(timeout_s)
         self._system = self._mavsdk.first_autopilot(timeout_s)
         if self._system is None:
