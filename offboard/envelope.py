@@ -136,3 +136,23 @@ def check_envelope(fc: FlightConfig, home: Home, position_ned_m: np.ndarray,
         if not a <= rel[i] <= b:
             return f"{name} {rel[i]:.2f} m from home outside geofence_{name}_m [{a:g}, {b:g}]"
     return None
+
+
+# The pre-flight check samples the trajectory this often (s of trajectory time): at 5 m/s a
+# breach shorter than 10 cm could slip between two samples, which the in-flight check catches.
+TRAJECTORY_CHECK_STEP_S = 0.02
+LEVEL_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def trajectory_outside(fc: FlightConfig, home: Home, trajectory) -> str | None:
+    """Why the reference ``trajectory`` (``duration_s``, ``sample(t)``) would leave the envelope
+    if flown from ``home`` (the geofence box, the altitude band, max_speed_m_s), or None: the
+    pre-flight check, before anything arms."""
+    n = max(1, int(math.ceil(trajectory.duration_s / TRAJECTORY_CHECK_STEP_S)))
+    for k in range(n + 1):
+        t = min(k * TRAJECTORY_CHECK_STEP_S, trajectory.duration_s)
+        ref = trajectory.sample(t)
+        why = check_envelope(fc, home, ref.position_ned_m, ref.velocity_ned_m_s, LEVEL_QUAT, True)
+        if why:
+            return f"the trajectory at t = {t:.2f} s: {'reference ' if why.startswith('speed') else ''}{why}"
+    return None

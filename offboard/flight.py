@@ -39,7 +39,7 @@ import numpy as np
 
 from . import trajectory as traj_mod
 from .controller import Controller, ControllerError, StepInfo
-from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat
+from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat, trajectory_outside
 from .link import CommandResult, Link, LinkError, NoHeartbeatError
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
@@ -121,6 +121,7 @@ class FlightResult:
     streams: list[str] = field(default_factory=list)
     in_envelope: bool = True
     attempts: list[dict] = field(default_factory=list)   # earlier flights of a --reconnect run
+    log_dir: str = ""                                    # where the flight's logs went
 
     @property
     def exit_code(self) -> int:
@@ -316,6 +317,10 @@ class Flight:
                 yaw_rad=self._yaw0, **self.trajectory_options)
         except ValueError as e:
             raise _Stop(ExitReason.REFUSED, f"bad trajectory {self.trajectory_spec!r}: {e}") from None
+        outside = trajectory_outside(fc, self._home, self._trajectory)
+        if outside:      # from where the vehicle stands: before anything is armed
+            self.result.in_envelope = False
+            raise _Stop(ExitReason.ENVELOPE, f"not flying {self.trajectory_spec}: {outside}; nothing was armed")
         self._takeoff = traj_mod.takeoff(self._home.position_ned_m, fc.takeoff_altitude_m,
                                          fc.takeoff_speed_m_s, self._yaw0)
         self._loop(first)

@@ -367,16 +367,20 @@ def load_waypoint_file(path: str | Path, start_ned_m: Sequence[float], altitude_
     (north_m and east_m required), one waypoint per row, frame "start", lines starting with #
     ignored, empty cells take the default.
     """
-    path = Path(path)
     start = _vec3(start_ned_m, "start_ned_m")
-    if path.suffix.lower() == ".toml":
+    if str(path).lower().startswith(INLINE_WAYPOINTS):
+        keyed, frame, speed = parse_inline_waypoints(str(path)), "start", 1.0
+        path = Path("--trajectory")
+    elif Path(path).suffix.lower() == ".toml":
+        path = Path(path)
         table = check_table(path, "trajectory", read_toml(path), WAYPOINT_FILE_SCHEMA)
         rows = table["waypoints"]
         if not isinstance(rows, list) or not rows:
             raise ConfigError(path, "waypoints", "must be a non-empty array of tables [[waypoints]]")
         keyed = [(f"waypoints[{i}]", r) for i, r in enumerate(rows)]
         frame, speed = table["frame"], table["speed_m_s"]
-    elif path.suffix.lower() == ".csv":
+    elif Path(path).suffix.lower() == ".csv":
+        path = Path(path)
         keyed = _read_waypoint_csv(path)
         frame, speed = "start", 1.0
     else:
@@ -392,6 +396,45 @@ def load_waypoint_file(path: str | Path, start_ned_m: Sequence[float], altitude_
         out.append(Waypoint(pos, speed if w["speed_m_s"] is None else w["speed_m_s"],
                             None if w["yaw_deg"] is None else math.radians(w["yaw_deg"]), w["hold_s"]))
     return out
+
+
+# Waypoints on the command line: "waypoints:N,E,ALT[,HOLD_S];N,E,ALT..." (m north, m east, m above
+# the start point, s to hold), the start frame, default speed.
+INLINE_WAYPOINTS = "waypoints:"
+INLINE_COLUMNS = ("north_m", "east_m", "altitude_m", "hold_s")
+
+
+def parse_inline_waypoints(spec: str) -> list[tuple[str, dict[str, Any]]]:
+    """The rows of ``waypoints:N,E,ALT[,HOLD_S];...`` as a waypoint file's (key, row) pairs."""
+    body = spec[len(INLINE_WAYPOINTS):]
+    points = [p for p in body.replace(" ", "").split(";") if p]
+    if not points:
+        raise ConfigError("--trajectory", "", f"no waypoints in {spec!r}: give {INLINE_WAYPOINTS}N,E,ALT;N,E,ALT")
+    out = []
+    for i, point in enumerate(points, 1):
+        cells = point.split(",")
+        if not 3 <= len(cells) <= 4:
+            raise ConfigError("--trajectory", f"waypoint {i}", f"{point!r}: need north_m,east_m,altitude_m[,hold_s]")
+        row = {}
+        for name, cell in zip(INLINE_COLUMNS, cells):
+            try:
+                row[name] = float(cell)
+            except ValueError:
+                raise ConfigError("--trajectory", f"waypoint {i}.{name}", f"must be a number, got {cell!r}") from None
+        out.append((f"waypoint {i}", row))
+    return out
+
+
+def inline_waypoints(points: Sequence[Sequence[float]]) -> str:
+    """The ``waypoints:...`` spec of points (north_m, east_m, altitude_m[, hold_s]) from the start."""
+    parts = []
+    for i, p in enumerate(points, 1):
+        vals = [float(x) for x in p]
+        if not 3 <= len(vals) <= 4 or not all(math.isfinite(v) for v in vals):
+            raise ConfigError("waypoints", f"waypoint {i}", f"{p!r}: need 3 or 4 finite numbers "
+                              "(north_m, east_m, altitude_m[, hold_s])")
+        parts.append(",".join(f"{v:.17g}" for v in vals))
+    return INLINE_WAYPOINTS + ";".join(parts)
 
 
 def _read_waypoint_csv(path: Path) -> list[tuple[str, dict[str, Any]]]:
@@ -464,11 +507,11 @@ def load_trajectory(spec: str, start_ned_m: Sequence[float], altitude_m: float, 
     name = spec.lower()
     if name in TRAJECTORY_NAMES:
         kind = name
-    elif Path(spec).suffix.lower() in (".toml", ".csv"):
+    elif name.startswith(INLINE_WAYPOINTS) or Path(spec).suffix.lower() in (".toml", ".csv"):
         kind = "file"
     else:
-        raise ConfigError(spec, "trajectory", f"not a trajectory: give one of {', '.join(TRAJECTORY_NAMES)} "
-                          "or a waypoint file ending in .toml or .csv")
+        raise ConfigError(spec, "trajectory", f"not a trajectory: give one of {', '.join(TRAJECTORY_NAMES)}, "
+                          f"a waypoint file ending in .toml or .csv, or {INLINE_WAYPOINTS}N,E,ALT;N,E,ALT...")
     unknown = sorted(set(opts) - set(_OPTS[kind]))
     if unknown:
         raise ValueError(f"trajectory {spec!r} takes no option {', '.join(unknown)} "

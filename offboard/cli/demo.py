@@ -190,7 +190,7 @@ def make_report(log_dir: Path, out_png: Path) -> Path | None:
 
 def main(args) -> int:
     args.config = resolve_config(args.config)
-    if args.trajectory is None:
+    if args.trajectory is None and not args.waypoints:
         args.trajectory = "figure8"
     setup = setup_flight(args)
     out = Path(args.out) if args.out else Path("demo-out") / time.strftime("%Y%m%d-%H%M%S")

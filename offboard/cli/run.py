@@ -71,6 +71,9 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    help="MAVLink backend (default pymavlink)")
     p.add_argument("--trajectory", help="hover | circle | figure8 | waypoint FILE (.toml or .csv) "
                    "(default: [flight] trajectory)")
+    p.add_argument("--waypoints", metavar="N,E,ALT[,HOLD];...",
+                   help="fly these waypoints instead of --trajectory: metres north, east and above the "
+                   "start point (and seconds to hold), ';' between points, e.g. '2,0,2;2,2,2,1;0,0,2'")
     p.add_argument("--rate-hz", type=float, help="control loop rate, 1..1000 Hz (default: [controller] rate_hz)")
     p.add_argument("--sync", choices=("timer", "state"), default="timer",
                    help="timer: fixed-rate loop on the monotonic clock (default); state: one step per fresh "
@@ -175,19 +178,33 @@ def setup_flight(args) -> FlightSetup:
     if fc.busy_poll_us and getattr(args, "link", "pymavlink") != "pymavlink":
         raise ConfigError(cfg.path, "flight.busy_poll_us", "busy polling needs --link pymavlink "
                           "(MAVSDK reads the socket on its own thread); set it to 0 or drop --busy-poll-us")
+    waypoints = getattr(args, "waypoints", None)
+    if waypoints:
+        if args.trajectory:
+            raise ConfigError(cfg.path, "--waypoints", "give --waypoints or --trajectory, not both")
+        from ..trajectory import INLINE_WAYPOINTS
+        args.trajectory = INLINE_WAYPOINTS + waypoints
     trajectory = args.trajectory or fc.trajectory
-    check_trajectory(cfg, fc, trajectory)
+    check_trajectory(cfg, fc, trajectory, "--waypoints" if waypoints else "--trajectory")
     return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller, gains_in_use(cfg, design))
 
 
-def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str) -> None:
-    """Build the trajectory once from a dummy start so a bad name, file or option is a
-    ConfigError before anything connects."""
+def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str = "--trajectory") -> None:
+    """Build the trajectory once from a start at the origin so a bad name, file or option, or a
+    path that leaves the geofence, the altitude band or max_speed_m_s, is a ConfigError before
+    anything connects (the flight checks again from where the vehicle really is)."""
+    import numpy as np
+
+    from ..envelope import Home, trajectory_outside
     from ..trajectory import load_trajectory
     try:
-        load_trajectory(trajectory, (0.0, 0.0, 0.0), fc.takeoff_altitude_m, **fc.options_for(trajectory))
+        traj = load_trajectory(trajectory, (0.0, 0.0, 0.0), fc.takeoff_altitude_m, **fc.options_for(trajectory))
     except ValueError as e:
         raise ConfigError(cfg.path, "flight.trajectory_options", f"trajectory {trajectory!r}: {e}") from None
+    why = trajectory_outside(fc, Home(np.zeros(3)), traj)
+    if why:
+        raise ConfigError(cfg.path, flag if trajectory != fc.trajectory else "flight.trajectory",
+                          f"{trajectory}: {why}; nothing was armed")
 
 
 def check_connect(connect: str, baud: int = 57600) -> None:
