@@ -165,10 +165,15 @@ def home_position(home: Home, t_s: float):
                                            us(t_s))
 
 
+# v1.13.0 release: the PX4 whose MAVLink receiver still took SET_ACTUATOR_CONTROL_TARGET, as this
+# simulator does (offboard.link.px4.output_modes_taken reads it so).
+SIM_FLIGHT_SW_VERSION = 0x010D00FF
+
+
 def autopilot_version(sysid: int):
     uid2 = [0] * 18
     return M.MAVLink_autopilot_version_message(
-        CAPABILITIES, 0x010F00FF, 0x010F00FF, 0, 0, list(b"simbrdg\0"), [0] * 8, [0] * 8, 0x26AC, 0x0011,
+        CAPABILITIES, SIM_FLIGHT_SW_VERSION, SIM_FLIGHT_SW_VERSION, 0, 0, list(b"simbrdg\0"), [0] * 8, [0] * 8, 0x26AC, 0x0011,
         0x53494D0000000000 | sysid, uid2)
 
 

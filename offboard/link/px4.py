@@ -91,3 +91,46 @@ def refusal_hint(command: int, result: int | None) -> str:
     if command == CMD_SET_MESSAGE_INTERVAL:
         return "stream rate request refused: the vehicle may not support that message"
     return "check the vehicle's console or ground station for the reason"
+
+
+# --- what a flight stack is and what it takes (HEARTBEAT.autopilot, AUTOPILOT_VERSION) ------------------
+
+AUTOPILOT_NAMES = {0: "generic", 3: "ArduPilot", 8: "none (not an autopilot)", 12: "PX4"}
+MAV_AUTOPILOT_PX4 = 12
+CAP_SET_ATTITUDE_TARGET = 64      # MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+# PX4's MAVLink receiver lost its SET_ACTUATOR_CONTROL_TARGET handler with v1.14 (control
+# allocation): from then on thrust + torque setpoints are ignored.
+PX4_LAST_ACTUATOR_CONTROL = (1, 13)
+VERSION_TYPES = {0: "dev", 64: "alpha", 128: "beta", 192: "rc", 255: "release"}
+
+
+def autopilot_name(autopilot: int) -> str:
+    return AUTOPILOT_NAMES.get(autopilot, f"autopilot {autopilot}")
+
+
+def capability_names(capabilities: int) -> list[str]:
+    """The MAV_PROTOCOL_CAPABILITY names set in ``capabilities`` (pymavlink's enum)."""
+    from pymavlink.dialects.v20 import common as mavlink
+    entries = mavlink.enums["MAV_PROTOCOL_CAPABILITY"]
+    return [entries[bit].name.removeprefix("MAV_PROTOCOL_CAPABILITY_") for bit in sorted(entries)
+            if bit and capabilities & bit and not entries[bit].name.endswith("ENUM_END")]
+
+
+def version_string(flight_sw_version: int) -> str:
+    """AUTOPILOT_VERSION.flight_sw_version as ``v1.15.0`` (``-dev``, ``-rc``...: its type byte)."""
+    major, minor, patch, kind = ((flight_sw_version >> s) & 0xFF for s in (24, 16, 8, 0))
+    suffix = "" if kind == 255 else f"-{VERSION_TYPES.get(kind, kind)}"
+    untagged = " (untagged build)" if (major, minor, patch) == (0, 0, 0) else ""
+    return f"v{major}.{minor}.{patch}{suffix}{untagged}"
+
+
+def output_modes_taken(autopilot: int, flight_sw_version: int, capabilities: int) -> dict[str, bool]:
+    """Which offboard output modes (offboard.envelope.MODES) a flight stack takes, from its
+    HEARTBEAT's autopilot and its AUTOPILOT_VERSION: rates and attitude need SET_ATTITUDE_TARGET
+    (its capability bit); thrust-torque needs SET_ACTUATOR_CONTROL_TARGET, which only PX4 up to
+    v1.13 takes (a build from an untagged source tree reports v0.0.0: it is newer than any
+    release, as PX4 main is). The one owner of this fact."""
+    attitude = bool(capabilities & CAP_SET_ATTITUDE_TARGET)
+    version = ((flight_sw_version >> 24) & 0xFF, (flight_sw_version >> 16) & 0xFF)
+    torque = autopilot == MAV_AUTOPILOT_PX4 and (0, 0) < version <= PX4_LAST_ACTUATOR_CONTROL
+    return {"thrust-torque": torque, "rates": attitude, "attitude": attitude}
