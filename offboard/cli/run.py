@@ -97,7 +97,10 @@ def register(subparsers) -> None:
                    "or a serial device (default udpin:0.0.0.0:14540, where PX4 SITL sends)")
     p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
     p.add_argument("--target-system", type=int, help="vehicle system id (default: the first vehicle heard)")
-    p.add_argument("--log-dir", help="log directory (default logs/flight-YYYYmmdd-HHMMSS)")
+    logs = p.add_mutually_exclusive_group()
+    logs.add_argument("--log-dir", help="log directory (default logs/flight-YYYYmmdd-HHMMSS)")
+    logs.add_argument("--log-root", metavar="DIR",
+                      help="a new DIR/flight-YYYYmmdd-HHMMSS for each run (a service's logs)")
     sig = p.add_mutually_exclusive_group()
     sig.add_argument("--signing-key", metavar="FILE",
                      help="sign and verify MAVLink 2 with the key in FILE (mode 0600; see below)")
@@ -216,8 +219,14 @@ def check_connect(connect: str, baud: int = 57600) -> None:
         raise ConfigError("--connect", "", str(e)) from None
 
 
-def default_log_dir() -> Path:
-    return Path("logs") / time.strftime("flight-%Y%m%d-%H%M%S")
+def default_log_dir(root: str | Path = "logs") -> Path:
+    """A new flight's log folder under ``root``: flight-YYYYmmdd-HHMMSS (-2, -3... if taken)."""
+    base = Path(root) / time.strftime("flight-%Y%m%d-%H%M%S")
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    return path
 
 
 def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_state: bool,
@@ -318,7 +327,7 @@ def main(args) -> int:
     except (SigningKeyError, OSError) as e:
         print(f"offboard: signing key: {e}", file=sys.stderr)
         return 2
-    log_dir = Path(args.log_dir) if args.log_dir else default_log_dir()
+    log_dir = Path(args.log_dir) if args.log_dir else default_log_dir(args.log_root or "logs")
     link_kwargs = {"baud": args.baud}
     if args.target_system is not None:
         link_kwargs["target_system"] = args.target_system
