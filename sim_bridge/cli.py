@@ -12,6 +12,8 @@ import signal
 import sys
 import threading
 
+from offboard.argtypes import positive_float
+
 DESCRIPTION = """\
 A simulated quadrotor that speaks MAVLink 2 over UDP the way PX4 SITL does, so the offboard
 controller, MAVSDK, MAVProxy or QGroundControl can fly it on this machine.
@@ -61,16 +63,6 @@ Exit status: 0 on Ctrl-C / SIGTERM / --duration (logs closed), 2 on a bad vehicl
 """
 
 
-def _positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {s}")
-    return v
-
-
 def _wind(s: str) -> tuple[float, float, float, float]:
     parts = s.split(",")
     try:
@@ -114,10 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pymavlink connection string, repeatable; the first one REPLACES the defaults "
                         "(udpout:127.0.0.1:14540 and udpout:127.0.0.1:14550)")
     clk = p.add_mutually_exclusive_group()
-    clk.add_argument("--speed", type=_positive_float, default=None, metavar="N",
+    clk.add_argument("--speed", type=positive_float, default=None, metavar="N",
                      help="run N times faster than real time (default 1)")
     clk.add_argument("--lockstep", action="store_true", help="advance one step per setpoint message")
-    p.add_argument("--step-ms", type=_positive_float, default=None, metavar="MS",
+    p.add_argument("--step-ms", type=positive_float, default=None, metavar="MS",
                    help="lockstep step in milliseconds (default 4)")
     p.add_argument("--seed", type=int, default=0, help="random seed for noise and gusts (default 0)")
     p.add_argument("--wind", type=_wind, default=None, metavar="N,E,D[,GUST]",
@@ -137,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write DIR/state.csv (true state each control tick) and DIR/events.jsonl")
     p.add_argument("--json-status", action="store_true",
                    help="print one JSON object per second (t_sim_s, mode, armed, position_ned_m, ...)")
-    p.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="exit after S wall-clock seconds")
     return p
 

@@ -52,3 +52,17 @@ class InBackground:
     @property
     def alive(self) -> bool:
         return self.thread.is_alive()
+
+
+def signal_when(proc, ready: Callable[[], bool], sig: int, timeout_s: float, what: str = "ready") -> tuple[str, str]:
+    """Send ``sig`` to the subprocess ``proc`` once ``ready()`` holds (within ``timeout_s``) and
+    return its (stdout, stderr) once it has exited; a process that outlives this is killed."""
+    from waiting import until
+    try:
+        assert until(ready, timeout_s), f"never {what} within {timeout_s:g} s"
+        proc.send_signal(sig)
+        return proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -1,12 +1,11 @@
 """Beside a router: MAVProxy between the vehicle (sim-bridge) and offboard, as on a companion
 computer whose flight-controller link a router shares (docs/companion.md). The vehicle sends to
-the router, the router forwards over UDP to offboard and to a ground station; offboard flies
+the router, the router forwards over UDP to offboard (as to a ground station); offboard flies
 through it, and `offboard check` describes the vehicle through it."""
 from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -14,31 +13,20 @@ import pytest
 
 import offboard
 from offboard.cli import main
+from offboard.cli.demo import SimProcess
 from test_flight_sim import Sim, free_udp_port, quick_config
 
 
-class Router:
-    """MAVProxy as a headless router: --master where the vehicle sends, --out to offboard."""
-
-    def __init__(self, vehicle_port: int, out_ports: list[int], workdir: Path):
-        exe = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
-        if not Path(exe).exists():
-            pytest.skip("MAVProxy is not installed (pip install mavproxy; the [test] extra has it)")
-        argv = [sys.executable, exe, f"--master=udpin:127.0.0.1:{vehicle_port}", "--daemon", "--non-interactive",
-                "--default-modules=link", f"--state-basedir={workdir}", "--nowait"]
-        argv += [f"--out=udpout:127.0.0.1:{p}" for p in out_ports]
-        self.log = open(workdir / "mavproxy.log", "w")
-        self.proc = subprocess.Popen(argv, stdout=self.log, stderr=subprocess.STDOUT, cwd=workdir)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self.log.close()
+def router(vehicle_port: int, out_ports: list[int], workdir: Path) -> SimProcess:
+    """MAVProxy as a headless router (--master where the vehicle sends, --out to offboard), a
+    child process like the simulator (the demo's SimProcess: stopped by SIGTERM, then killed)."""
+    exe = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
+    if not Path(exe).exists():
+        pytest.skip("MAVProxy is not installed (pip install mavproxy; the [test] extra has it)")
+    argv = [sys.executable, exe, f"--master=udpin:127.0.0.1:{vehicle_port}", "--daemon", "--non-interactive",
+            "--default-modules=link", f"--state-basedir={workdir}", "--nowait"]
+    argv += [f"--out=udpout:127.0.0.1:{p}" for p in out_ports]
+    return SimProcess(argv, workdir / "mavproxy.log")
 
 
 @pytest.fixture
@@ -51,9 +39,9 @@ def routed(tmp_path):
         vehicle_port, offboard_port = free_udp_port(), free_udp_port()
         sim = Sim(cfg, vehicle_port, lockstep=lockstep, log_path=tmp_path / "sim.log")
         made.append(sim)
-        router = Router(vehicle_port, [offboard_port], tmp_path)
-        made.append(router)
-        return cfg, offboard_port, sim, router
+        mp = router(vehicle_port, [offboard_port], tmp_path)
+        made.append(mp)
+        return cfg, offboard_port, sim, mp
 
     yield start
     for thing in reversed(made):
@@ -61,11 +49,11 @@ def routed(tmp_path):
 
 
 def test_offboard_flies_through_mavproxy(routed, tmp_path):
-    cfg, port, sim, router = routed(lockstep=True)
+    cfg, port, sim, mp = routed(lockstep=True)
     result = offboard.fly(cfg, f"udpin:127.0.0.1:{port}", mode="rates", trajectory="hover", sync="state",
                           log_dir=tmp_path / "log", echo=lambda line: None)
     assert result.exit_code == 0, result.detail
-    assert router.proc.poll() is None               # the router carried the whole flight
+    assert mp.proc.poll() is None                   # the router carried the whole flight
     assert sim.wait_status(lambda d: d["landed"] and not d["armed"], 10.0), sim.last
     # offboard took the state only from the vehicle (system 1, component 1), not from the router's
     # own HEARTBEAT (MAVProxy is a ground station, system 255)

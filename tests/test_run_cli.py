@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 from offboard.cli import main
+from scenarios import signal_when
 from test_flight_sim import REPO, Sim, check_logs, free_udp_port, quick_config, wait_phase
 
 OFFBOARD = [sys.executable, "-m", "offboard"]
@@ -26,14 +27,8 @@ def test_sigint_lands_disarms_and_flushes_the_logs(tmp_path):
     try:
         proc = subprocess.Popen(hover_argv(cfg, port, log_dir), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True, cwd=REPO)
-        try:
-            assert wait_phase(log_dir, "track", 30.0)
-            proc.send_signal(signal.SIGINT)
-            out, err = proc.communicate(timeout=30)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        out, err = signal_when(proc, lambda: wait_phase(log_dir, "track", 30.0), signal.SIGINT, 30.0,
+                               "in the track phase")
         assert proc.returncode == 130, err
         result = json.loads(out)
         assert result["reason"] == "INTERRUPTED"

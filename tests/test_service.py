@@ -14,7 +14,7 @@ import pytest
 from offboard.cli import main
 from offboard.service import NO_RESTART_EXIT_CODES
 from test_flight_sim import Sim, free_udp_port, quick_config
-from waiting import until
+from scenarios import signal_when
 
 
 def unit_lines(text: str) -> dict[str, str]:
@@ -63,17 +63,11 @@ def test_sigterm_to_the_service_command_lands_and_disarms(tmp_path):
     try:
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 cwd=tmp_path / "logs")
-        try:
-            def tracking():
-                logs = list((tmp_path / "logs").glob("flight-*/events.csv"))
-                return logs and ",track," in logs[0].read_text()
-            assert until(tracking, 60.0), "the flight never reached the track phase"
-            proc.send_signal(signal.SIGTERM)       # what systemctl stop sends
-            out, err = proc.communicate(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        def tracking():
+            logs = list((tmp_path / "logs").glob("flight-*/events.csv"))
+            return bool(logs) and ",track," in logs[0].read_text()
+        # SIGTERM is what systemctl stop sends
+        out, err = signal_when(proc, tracking, signal.SIGTERM, 60.0, "in the track phase")
         assert proc.returncode == 130, err
         result = json.loads(out)
         assert [p["phase"] for p in result["phases"]][-4:] == ["land", "touchdown", "disarm", "done"]

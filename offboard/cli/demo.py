@@ -11,6 +11,7 @@ import threading
 import time
 from pathlib import Path
 
+from ..argtypes import positive_float
 from ..config import ConfigError
 from ..logs import DEMO_FLIGHT_DIR
 from .run import add_flight_arguments, fly, setup_flight
@@ -44,7 +45,7 @@ def register(subparsers) -> None:
     p.add_argument("--px4-ports", action="store_true",
                    help="use PX4 SITL's ports (the sim sends to 14540 and 14550) instead of free ones")
     clock = p.add_mutually_exclusive_group()
-    clock.add_argument("--speed", type=positive_speed, metavar="N",
+    clock.add_argument("--speed", type=positive_float, metavar="N",
                        help="simulate N times faster than real time (N > 0; 1 = real time, 0.5 = half speed)")
     clock.add_argument("--lockstep", action="store_true",
                        help="advance the simulation one step per setpoint (as fast as possible)")
@@ -55,17 +56,6 @@ def register(subparsers) -> None:
                    help="how to start the simulator (default: this Python's -m sim_bridge)")
     add_flight_arguments(p)
     p.set_defaults(func=main, trajectory=None)
-
-
-def positive_speed(text: str) -> float:
-    """--speed N: a finite number > 0 (argparse says what is wrong otherwise)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be > 0 (1 = real time), got {text}")
-    return v
 
 
 def free_udp_port() -> int:
