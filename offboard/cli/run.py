@@ -29,6 +29,8 @@ examples:
   offboard run --config configs/sih_quadx.toml --connect udpin:0.0.0.0:14540 --mode rates
   offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --link mavsdk --mode attitude
   offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --trajectory path.toml
+  offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --waypoints '2,0,2;2,2,2,1;0,0,2'
+  offboard run --config configs/sih_quadx.toml --connect /dev/ttyAMA0,921600 --mode rates
 
 trust (see docs/flight.md "Trust"):
   --signing-key FILE   MAVLink 2 signing with the 32-byte key in FILE (64 hex digits, mode 0600;
