@@ -283,11 +283,13 @@ FAST_FAILSAFE = {"params": {"COM_OF_LOSS_T": 0.5, "SIM_OBL_HOLD_T": 0.5, "COM_DI
 
 
 def _geofence(tmp: Path) -> dict:
-    cfg = quick_config(tmp, geofence_north_m=[-10.0, 0.5], sim=FAST_FAILSAFE)
+    # A hover the fence holds (a path that leaves it is refused before arming: test_waypoints_cli),
+    # and a steady 8 N push north once airborne that carries the vehicle over the fence 0.1 m away.
+    cfg = quick_config(tmp, geofence_north_m=[-10.0, 0.1], sim={**FAST_FAILSAFE, "external_force": [8.0, 0.0, 0.0]})
     port = free_udp_port()
     sim = Sim(cfg, port, lockstep=False, log_path=tmp / "sim.log")
     try:
-        r = fly(cfg, port, tmp / "log", mode="thrust-torque", trajectory="figure8")
+        r = fly(cfg, port, tmp / "log", mode="thrust-torque", trajectory="hover")
         land = sim.wait_status(lambda d: d["mode"] == "AUTO.LAND", 5.0)
         down = sim.wait_status(lambda d: d["landed"] and not d["armed"], 20.0)
         return {"r": r, "land": land, "down": down, "last": sim.last, "log": tmp / "log"}
