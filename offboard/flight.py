@@ -46,11 +46,12 @@ import numpy as np
 
 from . import trajectory as traj_mod
 from .controller import Controller, ControllerError, StepInfo
-from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat
+from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat, trajectory_outside
 from .link import CommandResult, Link, LinkError, NoHeartbeatError
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
-from .link.px4 import ACK_TEMPORARILY_REJECTED, CAP_FTP, LAND as LAND_MODE, OFFBOARD, flight_sw_version, mode_refusal
+from .link.px4 import (ACK_TEMPORARILY_REJECTED, CAP_FTP, LAND as LAND_MODE, OFFBOARD, ack_name, flight_sw_version,
+                      mode_refusal)
 from .loop import GarbageOffPath, LoopStats, Pacer
 from .state import AttitudeSetpoint, Setpoint
 from .trajectory import Reference
@@ -158,6 +159,7 @@ class FlightResult:
     vehicle: dict = field(default_factory=dict)          # what it says about itself (AUTOPILOT_VERSION)
     state_rate: dict = field(default_factory=dict)       # asked_hz, received_hz, loop ("timer" | "state")
     touchdown: dict = field(default_factory=dict)        # how ground contact and disarm went
+    log_dir: str = ""                                    # where the flight's logs went
 
     @property
     def exit_code(self) -> int:
@@ -356,6 +358,10 @@ class Flight:
                 yaw_rad=self._yaw0, **self.trajectory_options)
         except ValueError as e:
             raise _Stop(ExitReason.REFUSED, f"bad trajectory {self.trajectory_spec!r}: {e}") from None
+        outside = trajectory_outside(fc, self._home, self._trajectory)
+        if outside:      # from where the vehicle stands: before anything is armed
+            self.result.in_envelope = False
+            raise _Stop(ExitReason.ENVELOPE, f"not flying {self.trajectory_spec}: {outside}; nothing was armed")
         self._takeoff = traj_mod.takeoff(self._home.position_ned_m, fc.takeoff_altitude_m,
                                          fc.takeoff_speed_m_s, self._yaw0)
         self._loop(first)
@@ -579,6 +585,11 @@ class Flight:
 
     def _refused(self, res: CommandResult, doing: str) -> None:
         st = self.link.status()
+        if st is not None and st.signed and self.link.counters.signing is None:
+            # A signing vehicle denies every unsigned command: its pre-arm state is not the reason.
+            raise _Stop(ExitReason.REFUSED, f"{doing}: {ack_name(res.result)}: the vehicle signs its MAVLink "
+                        "and refuses unsigned commands; this controller does not sign: give it the "
+                        "vehicle's key with --signing-key FILE (or --signing with $MAVLINK_SIGNING_KEY)")
         said = f"; the vehicle said: {st.last_text!r}" if st and st.last_text else ""
         checks = self.link.events.checks()
         if checks:

@@ -11,7 +11,9 @@ import threading
 import time
 from pathlib import Path
 
+from ..argtypes import positive_float
 from ..config import ConfigError
+from ..logs import DEMO_FLIGHT_DIR
 from .run import add_flight_arguments, fly, setup_flight
 
 DESCRIPTION = """\
@@ -43,7 +45,8 @@ def register(subparsers) -> None:
     p.add_argument("--px4-ports", action="store_true",
                    help="use PX4 SITL's ports (the sim sends to 14540 and 14550) instead of free ones")
     clock = p.add_mutually_exclusive_group()
-    clock.add_argument("--speed", type=float, help="simulate N times faster than real time")
+    clock.add_argument("--speed", type=positive_float, metavar="N",
+                       help="simulate N times faster than real time (N > 0; 1 = real time, 0.5 = half speed)")
     clock.add_argument("--lockstep", action="store_true",
                        help="advance the simulation one step per setpoint (as fast as possible)")
     p.add_argument("--seed", type=int, default=0, help="simulator noise seed (default 0)")
@@ -91,6 +94,30 @@ class SimProcess:
                     self.lines.append(json.loads(line))
                 except ValueError:
                     pass
+
+    def wait_running(self, timeout_s: float = SIM_START_TIMEOUT_S) -> float:
+        """Block until the simulator prints its first status line (it runs) and return the wall
+        time it took; raise RuntimeError with its last stderr line if it exits first or takes
+        longer than ``timeout_s``."""
+        t0 = time.monotonic()
+        while not self.lines:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the simulator exited at once (status {self.proc.returncode}): "
+                                   f"{self.last_error_line() or 'no message'}")
+            if time.monotonic() - t0 > timeout_s:
+                raise RuntimeError(f"the simulator printed no status within {timeout_s:g} s")
+            time.sleep(0.02)
+        return time.monotonic() - t0
+
+    def last_error_line(self) -> str:
+        """The last line the simulator wrote to its stderr log."""
+        self._err.flush()
+        try:
+            text = Path(self._err.name).read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return ""
+        lines = [line for line in text.splitlines() if line.strip()]
+        return lines[-1] if lines else ""
 
     @property
     def last(self) -> dict | None:
@@ -144,28 +171,35 @@ def make_report(log_dir: Path, out_png: Path) -> Path | None:
 
 def main(args) -> int:
     args.config = resolve_config(args.config)
-    if args.trajectory is None:
+    if args.trajectory is None and not args.waypoints:
         args.trajectory = "figure8"
     setup = setup_flight(args)
     out = Path(args.out) if args.out else Path("demo-out") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     port = None if args.px4_ports else free_udp_port()
     connect = "udpin:0.0.0.0:14540" if args.px4_ports else f"udpin:127.0.0.1:{port}"
+    def say(line: str) -> None:      # progress on stderr, as the flight's own lines
+        print(f"offboard demo: {line}", file=sys.stderr, flush=True)
+    say(f"starting the simulator ({'PX4 SITL ports' if args.px4_ports else f'UDP port {port}'}, "
+        f"{'lockstep' if args.lockstep else f'speed x{args.speed:g}' if args.speed else 'real time'}); "
+        f"output in {out}")
     sim = SimProcess(sim_argv(args, args.config, port), out / "sim.log")
     # Faster than real time, a fixed wall-clock rate would be a slower rate on the vehicle's clock:
     # step once per fresh state instead.
     sync_state = args.sync == "state" or bool(args.lockstep) or bool(args.speed)
     try:
-        if sim.proc.poll() is not None:
-            raise ConfigError(args.config, "", f"the simulator exited at once ({sim.proc.returncode}); "
-                              f"see {out / 'sim.log'}")
-        result = fly(setup, connect, args.link, out / "flight", sync_state)
+        try:
+            took = sim.wait_running()
+        except RuntimeError as e:
+            raise ConfigError(args.config, "", f"{e} (see {out / 'sim.log'})") from None
+        say(f"simulator running after {took:.1f} s; flying {setup.trajectory} in {setup.mode} mode")
+        result = fly(setup, connect, args.link, out / DEMO_FLIGHT_DIR, sync_state)
     finally:
         rc = sim.stop()
     last = sim.last or {}
     (out / "sim-status.jsonl").write_text("".join(json.dumps(d) + "\n" for d in sim.lines), encoding="utf-8")
     crashed = bool(last.get("crashed"))
-    report = make_report(out / "flight", out / "report.png")
+    report = make_report(out / DEMO_FLIGHT_DIR, out / "report.png")
     line = summary_line(result, setup, args.link, report)
     ok = result.exit_code == 0 and result.in_envelope and not crashed
     if args.json:

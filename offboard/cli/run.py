@@ -30,6 +30,8 @@ examples:
   offboard run --config configs/sih_quadx.toml --connect udpin:0.0.0.0:14540 --mode rates
   offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --link mavsdk --mode attitude
   offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --trajectory path.toml
+  offboard run --config configs/x500.toml --connect udpin:0.0.0.0:14540 --waypoints '2,0,2;2,2,2,1;0,0,2'
+  offboard run --config configs/sih_quadx.toml --connect /dev/ttyAMA0,921600 --mode rates
 
 trust (see docs/flight.md "Trust"):
   --signing-key FILE   MAVLink 2 signing with the 32-byte key in FILE (64 hex digits, mode 0600;
@@ -72,6 +74,9 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    help="MAVLink backend (default pymavlink)")
     p.add_argument("--trajectory", help="hover | circle | figure8 | waypoint FILE (.toml or .csv) "
                    "(default: [flight] trajectory)")
+    p.add_argument("--waypoints", metavar="N,E,ALT[,HOLD];...",
+                   help="fly these waypoints instead of --trajectory: metres north, east and above the "
+                   "start point (and seconds to hold), ';' between points, e.g. '2,0,2;2,2,2,1;0,0,2'")
     p.add_argument("--rate-hz", type=float, help="control loop rate, 1..1000 Hz (default: [controller] rate_hz)")
     p.add_argument("--sync", choices=("timer", "state"), default="timer",
                    help="timer: fixed-rate loop on the monotonic clock (default); state: one step per fresh "
@@ -99,7 +104,10 @@ def register(subparsers) -> None:
                    "or a serial device (default udpin:0.0.0.0:14540, where PX4 SITL sends)")
     p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
     p.add_argument("--target-system", type=int, help="vehicle system id (default: the first vehicle heard)")
-    p.add_argument("--log-dir", help="log directory (default logs/flight-YYYYmmdd-HHMMSS)")
+    logs = p.add_mutually_exclusive_group()
+    logs.add_argument("--log-dir", help="log directory (default logs/flight-YYYYmmdd-HHMMSS)")
+    logs.add_argument("--log-root", metavar="DIR",
+                      help="a new DIR/flight-YYYYmmdd-HHMMSS for each run (a service's logs)")
     sig = p.add_mutually_exclusive_group()
     sig.add_argument("--signing-key", metavar="FILE",
                      help="sign and verify MAVLink 2 with the key in FILE (mode 0600; see below)")
@@ -131,6 +139,20 @@ class FlightSetup:
     rate_hz: float
     controller: object
     force_disarm: bool = False      # --force-disarm: override a refused disarm after landing
+    gains: str = ""          # which gains fly: the stored [gains] table or a fresh design, and why
+
+
+def gains_in_use(cfg: Config, design) -> str:
+    """One line naming the gains that fly: the file's stored [gains] table, or a design made now
+    (and why a stored table is not used, from `offboard.gains_file`)."""
+    if design.from_gains:
+        return (f"gains: the stored [gains] table of {cfg.path} ({design.kind}, written by offboard tune "
+                "--write); delete the table to design anew")
+    if not design.stale_gains:
+        return f"gains: designed now ({design.kind}, from [controller]); offboard tune --write stores them"
+    why = design.stale_gains.removeprefix("stored [gains] not used: ")
+    return (f"gains: designed now ({design.kind}); the stored [gains] table of {cfg.path} is NOT used: "
+            f"{why}; rerun offboard tune --write to store new ones")
 
 
 def setup_flight(args) -> FlightSetup:
@@ -162,28 +184,57 @@ def setup_flight(args) -> FlightSetup:
     if fc.busy_poll_us and getattr(args, "link", "pymavlink") != "pymavlink":
         raise ConfigError(cfg.path, "flight.busy_poll_us", "busy polling needs --link pymavlink "
                           "(MAVSDK reads the socket on its own thread); set it to 0 or drop --busy-poll-us")
+    waypoints = getattr(args, "waypoints", None)
+    if waypoints:
+        if args.trajectory:
+            raise ConfigError(cfg.path, "--waypoints", "give --waypoints or --trajectory, not both")
+        from ..trajectory import INLINE_WAYPOINTS
+        args.trajectory = INLINE_WAYPOINTS + waypoints
     trajectory = args.trajectory or fc.trajectory
-    check_trajectory(cfg, fc, trajectory, "--trajectory" if args.trajectory else "flight.trajectory")
+    check_trajectory(cfg, fc, trajectory, "--waypoints" if waypoints else "--trajectory")
     return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller,
-                       force_disarm=bool(getattr(args, "force_disarm", False)))
+                       force_disarm=bool(getattr(args, "force_disarm", False)), gains=gains_in_use(cfg, design))
 
 
-def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, key: str = "flight.trajectory") -> None:
-    """Build the trajectory once from a dummy start so a bad name, file or option is a
-    ConfigError before anything connects (``key``: where the name came from)."""
+def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str = "--trajectory") -> None:
+    """Build the trajectory once from a start at the origin so a bad name, file or option, or a
+    path that leaves the geofence, the altitude band or max_speed_m_s, is a ConfigError before
+    anything connects (the flight checks again from where the vehicle really is)."""
+    import numpy as np
+
+    from ..envelope import Home, trajectory_outside
     from ..trajectory import load_trajectory, trajectory_kind
     try:
         trajectory_kind(trajectory)
     except ValueError as e:
-        raise ConfigError(cfg.path, key, str(e)) from None
+        raise ConfigError(cfg.path, flag if trajectory != fc.trajectory else "flight.trajectory", str(e)) from None
     try:
-        load_trajectory(trajectory, (0.0, 0.0, 0.0), fc.takeoff_altitude_m, **fc.options_for(trajectory))
+        traj = load_trajectory(trajectory, (0.0, 0.0, 0.0), fc.takeoff_altitude_m, **fc.options_for(trajectory))
     except ValueError as e:
         raise ConfigError(cfg.path, "flight.trajectory_options", f"trajectory {trajectory!r}: {e}") from None
+    why = trajectory_outside(fc, Home(np.zeros(3)), traj)
+    if why:
+        raise ConfigError(cfg.path, flag if trajectory != fc.trajectory else "flight.trajectory",
+                          f"{trajectory}: {why}; nothing was armed")
 
 
-def default_log_dir() -> Path:
-    return Path("logs") / time.strftime("flight-%Y%m%d-%H%M%S")
+def check_connect(connect: str, baud: int = 57600) -> None:
+    """A connection string that names a link (a missing serial device too): ConfigError, exit 2."""
+    from ..connection import ConnectionStringError, parse_connection
+    try:
+        parse_connection(connect, baud)
+    except ConnectionStringError as e:
+        raise ConfigError("--connect", "", str(e)) from None
+
+
+def default_log_dir(root: str | Path = "logs") -> Path:
+    """A new flight's log folder under ``root``: flight-YYYYmmdd-HHMMSS (-2, -3... if taken)."""
+    base = Path(root) / time.strftime("flight-%Y%m%d-%H%M%S")
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    return path
 
 
 def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_state: bool,
@@ -198,12 +249,14 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
     from ..signing import key_fingerprint
 
     link_kwargs = dict(link_kwargs or {})
+    check_connect(connect, link_kwargs.get("baud", 57600))
     key = link_kwargs.get("signing_key")
     say_echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
+    say_echo(f"offboard: {setup.gains}")
     log = FlightLog(log_dir, controller=setup.controller,
                     meta={"config": str(setup.cfg.path), "connect": connect, "link": backend,
                           "trajectory": setup.trajectory, "sync": "state" if sync_state else "timer",
-                          "busy_poll_us": setup.fc.busy_poll_us,
+                          "busy_poll_us": setup.fc.busy_poll_us, "gains": setup.gains,
                           "signing": key_fingerprint(key) if key else "off"})
     del key
     t_log0 = time.monotonic()
@@ -282,7 +335,7 @@ def main(args) -> int:
     except (SigningKeyError, OSError) as e:
         print(f"offboard: signing key: {e}", file=sys.stderr)
         return 2
-    log_dir = Path(args.log_dir) if args.log_dir else default_log_dir()
+    log_dir = Path(args.log_dir) if args.log_dir else default_log_dir(args.log_root or "logs")
     link_kwargs = {"baud": args.baud}
     if args.target_system is not None:
         link_kwargs["target_system"] = args.target_system

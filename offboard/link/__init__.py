@@ -15,6 +15,7 @@ from typing import Any, Callable, Protocol
 
 from ..state import Setpoint
 from .assembler import StateSample
+from ..connection import normalize_url
 from .px4 import Px4Mode, ack_name, refusal_hint
 
 BACKENDS = ("pymavlink", "mavsdk")
@@ -63,6 +64,7 @@ class VehicleStatus:
     landed_state: int | None = None      # MAV_LANDED_STATE: 1 on ground, 2 in air, 4 landing
     last_text: str = ""                  # newest STATUSTEXT (or EVENT in words), for error messages
     autopilot: int = 0                   # HEARTBEAT autopilot type (MAV_AUTOPILOT: 12 PX4, 3 ArduPilot)
+    signed: bool = False                 # the vehicle's HEARTBEAT carries a MAVLink 2 signature
 
 
 @dataclass
@@ -166,16 +168,6 @@ class Link(Protocol):
         """Ask the vehicle to hold position by itself (AUTO.LOITER)."""
 
     def close(self) -> None: ...
-
-
-def normalize_url(url: str) -> str:
-    """Accept MAVSDK-style ``udpin://host:port`` as well as pymavlink's ``udpin:host:port``."""
-    for scheme in ("udpin", "udpout", "udp", "tcpin", "tcp", "serial"):
-        prefix = f"{scheme}://"
-        if url.startswith(prefix):
-            rest = url[len(prefix):]
-            return rest if scheme == "serial" else f"{scheme}:{rest}"
-    return url
 
 
 def open_link(backend: str, url: str, on_frame: FrameSink | None = None, **kwargs) -> Link:

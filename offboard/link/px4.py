@@ -39,7 +39,8 @@ MAV_COMP_ID_ONBOARD_COMPUTER = 191
 # HEARTBEAT autopilot types.
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
-AUTOPILOT_NAMES = {MAV_AUTOPILOT_ARDUPILOTMEGA: "ArduPilot", MAV_AUTOPILOT_PX4: "PX4"}
+AUTOPILOT_NAMES = {0: "generic", MAV_AUTOPILOT_ARDUPILOTMEGA: "ArduPilot", MAV_AUTOPILOT_INVALID: "none (not an autopilot)",
+                   MAV_AUTOPILOT_PX4: "PX4"}
 
 # AUTOPILOT_VERSION.capabilities bits (MAV_PROTOCOL_CAPABILITY) that say which setpoints a vehicle
 # takes. 1024 was SET_ACTUATOR_TARGET; MAVLink renamed it RESERVED3 when the flight stacks dropped
@@ -137,3 +138,34 @@ def refusal_hint(command: int, result: int | None) -> str:
     if command == CMD_SET_MESSAGE_INTERVAL:
         return "stream rate request refused: the vehicle may not support that message"
     return "check the vehicle's console or ground station for the reason"
+
+
+# --- what a flight stack is and what it takes (HEARTBEAT.autopilot, AUTOPILOT_VERSION) ------------------
+
+VERSION_TYPES = {0: "dev", 64: "alpha", 128: "beta", 192: "rc", 255: "release"}
+
+
+def autopilot_name(autopilot: int) -> str:
+    return AUTOPILOT_NAMES.get(autopilot, f"autopilot {autopilot}")
+
+
+def capability_names(capabilities: int) -> list[str]:
+    """The MAV_PROTOCOL_CAPABILITY names set in ``capabilities`` (pymavlink's enum)."""
+    from pymavlink.dialects.v20 import common as mavlink
+    entries = mavlink.enums["MAV_PROTOCOL_CAPABILITY"]
+    return [entries[bit].name.removeprefix("MAV_PROTOCOL_CAPABILITY_") for bit in sorted(entries)
+            if bit and capabilities & bit and not entries[bit].name.endswith("ENUM_END")]
+
+
+def version_string(flight_sw_version: int) -> str:
+    """AUTOPILOT_VERSION.flight_sw_version as ``v1.15.0`` (``-dev``, ``-rc``...: its type byte)."""
+    major, minor, patch, kind = ((flight_sw_version >> s) & 0xFF for s in (24, 16, 8, 0))
+    suffix = "" if kind == 255 else f"-{VERSION_TYPES.get(kind, kind)}"
+    untagged = " (untagged build)" if (major, minor, patch) == (0, 0, 0) else ""
+    return f"v{major}.{minor}.{patch}{suffix}{untagged}"
+
+
+def output_modes_taken(autopilot: int, capabilities: int) -> dict[str, bool]:
+    """Which offboard output modes a flight stack takes, from its AUTOPILOT_VERSION
+    ``capabilities`` (see :func:`mode_refusal`, the one rule)."""
+    return {mode: mode_refusal(mode, capabilities, autopilot) is None for mode in MODE_CAPABILITY}

@@ -83,6 +83,7 @@ class Transport:
         self._about_cond = threading.Condition()
         self.event_handlers: list[Callable] = []   # called with each EVENT / CURRENT_EVENT_SEQUENCE from the vehicle
         self._last_text = ""
+        self._vehicle_signs = False
         self.heartbeat_enabled = True
         # Signing and peer filtering (offboard.link.trust): refusals counted, reported <= 1/s.
         self._signing_key = signing_key
@@ -466,6 +467,9 @@ class Transport:
                 self.target_component = msg.get_srcComponent()
             if not self.from_vehicle(msg):
                 return
+            buf = msg.get_msgbuf()
+            # MAVLink 2 frame (magic 0xFD) with MAVLINK_IFLAG_SIGNED in its incompat flags
+            self._vehicle_signs = len(buf) > 2 and buf[0] == 0xFD and bool(buf[2] & 0x01)
             with self._status_lock:
                 self._last_hb, self._last_hb_t = msg, time.monotonic()
             self._hb_event.set()
@@ -525,7 +529,7 @@ class Transport:
             self._status_cache = cache
         _, sysid, compid, mode, armed, system_status, autopilot = cache
         return VehicleStatus(sysid, compid, mode, armed, system_status, time.monotonic() - t,
-                             self._landed_state, self._last_text, autopilot)
+                             self._landed_state, self._last_text, autopilot, self._vehicle_signs)
 
 
 ACK_TIMEOUT_S = 1.0
