@@ -50,7 +50,7 @@ from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat, trajec
 from .link import CommandResult, Link, LinkError, NoHeartbeatError
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
-from .link.px4 import (ACK_TEMPORARILY_REJECTED, CAP_FTP, LAND as LAND_MODE, OFFBOARD, ack_name, flight_sw_version,
+from .link.px4 import (ACK_TEMPORARILY_REJECTED, CAP_FTP, LAND as LAND_MODE, OFFBOARD, ack_name, version_string,
                       mode_refusal)
 from .loop import GarbageOffPath, LoopStats, Pacer
 from .state import AttitudeSetpoint, Setpoint
@@ -390,7 +390,7 @@ class Flight:
             self._say("events", events.load(CAPABILITY_TIMEOUT_S))
         else:
             self._event("events", events.without_metadata("the vehicle does not claim MAVLink FTP"))
-        version = flight_sw_version(int(av.flight_sw_version))
+        version = version_string(int(av.flight_sw_version))
         self.result.vehicle = {"autopilot": st.autopilot, "capabilities": int(av.capabilities),
                                "flight_sw_version": version}
         why = mode_refusal(self.mode, int(av.capabilities), st.autopilot, version)

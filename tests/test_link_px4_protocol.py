@@ -14,7 +14,7 @@ from offboard.link import dialect, open_link
 from offboard.link.events import EventMetadata, format_message
 from offboard.link.ftp import pack_payload, unpack_payload
 from offboard.link.px4 import (CAP_SET_ACTUATOR_TARGET, CAP_SET_ATTITUDE_TARGET, MAV_AUTOPILOT_PX4, OFFBOARD,
-                               flight_sw_version, mode_refusal)
+                               mode_refusal, version_string)
 from offboard.cli.demo import free_udp_port
 from waiting import until
 
@@ -91,7 +91,7 @@ def test_autopilot_version_is_asked_for_and_decides_the_mode(px4_like):
     link, v = px4_like
     av = _while_pumping(v, lambda: link.autopilot_version(3.0))
     assert av is not None and av.capabilities == CAP_SET_ATTITUDE_TARGET
-    why = mode_refusal("thrust-torque", av.capabilities, MAV_AUTOPILOT_PX4, flight_sw_version(av.flight_sw_version))
+    why = mode_refusal("thrust-torque", av.capabilities, MAV_AUTOPILOT_PX4, version_string(av.flight_sw_version))
     assert "thrust-torque" in why and "SET_ACTUATOR_CONTROL_TARGET" in why and why.endswith("use --mode rates")
     assert "v1.14.0" in why
     assert mode_refusal("rates", av.capabilities, MAV_AUTOPILOT_PX4) is None

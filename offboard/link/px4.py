@@ -90,13 +90,6 @@ LAND = Px4Mode(MAIN_AUTO, SUB_LAND)
 RTL = Px4Mode(MAIN_AUTO, SUB_RTL)
 
 
-def flight_sw_version(version: int) -> str:
-    """AUTOPILOT_VERSION.flight_sw_version (major, minor, patch, type bytes) as 'v1.15.0'; empty
-    for 0.0.0 (a development build, as PX4 main's SITL reports)."""
-    major, minor, patch = (version >> 24) & 0xFF, (version >> 16) & 0xFF, (version >> 8) & 0xFF
-    return f"v{major}.{minor}.{patch}" if major or minor or patch else ""
-
-
 def mode_refusal(mode: str, capabilities: int, autopilot: int, version: str = "") -> str | None:
     """Why a vehicle with these AUTOPILOT_VERSION ``capabilities`` cannot fly output ``mode``
     (None: it can). Names the mode, the message it needs and what to use instead."""
