@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from offboard.cli.demo import free_udp_port  # noqa: E402
 from offboard.flight import ExitReason  # noqa: E402
 from offboard.link import NoHeartbeatError, open_link  # noqa: E402
-from offboard.link.trust import ADMIT_HEARTBEATS, PeerAdmission  # noqa: E402
+from offboard.link.trust import ADMIT_HEARTBEATS, CLAIM_HOLD_S, PeerAdmission  # noqa: E402
 from test_flight_sim import REPO, check_logs, quick_config  # noqa: E402
 from test_link_pymavlink import TinyVehicle  # noqa: E402
 from test_trust_offboard_helpers import TrustSim, fly  # noqa: E402
@@ -125,6 +125,16 @@ def test_two_addresses_claiming_one_system_are_reported_and_neither_is_taken():
     assert _feed(adm, c, heartbeats=1, good=0, bad=1) is None
     _feed(adm, a, heartbeats=0, good=0, bad=1)
     assert adm.decide(b) is not None and adm.vehicle == b
+
+
+def test_a_sender_gone_quiet_is_no_rival_for_the_vehicle_that_restarted_elsewhere():
+    now = [0.0]
+    adm = PeerAdmission(clock=lambda: now[0])
+    old, new = ("127.0.0.1", 3000), ("127.0.0.1", 3001)
+    assert _feed(adm, old) is not None                          # the first simulator, killed then
+    now[0] += CLAIM_HOLD_S + 0.1
+    taken = _feed(adm, new)                                     # its restart, from a new port
+    assert taken is not None and adm.vehicle == new
 
 
 def test_two_vehicles_on_one_system_id_are_refused_by_address_at_connect():

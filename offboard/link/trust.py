@@ -83,6 +83,7 @@ class RefusalReporter:
 ADMIT_HEARTBEATS = 2       # vehicle HEARTBEATs from one address before it is taken for the vehicle
 MAX_CANDIDATES = 64        # addresses remembered (the newest; a flood from many ports cannot grow it)
 UNIT_QUATERNION_TOL = 0.1  # |q| within 1 +- this for an ATTITUDE_QUATERNION to be coherent
+CLAIM_HOLD_S = 2.5         # s an address still claims its system after its last frame (HEARTBEAT 1 Hz)
 
 
 @dataclass
@@ -96,6 +97,7 @@ class Candidate:
     good_states: int = 0
     bad_states: int = 0            # NaN, infinity, a quaternion far from unit length
     last_heartbeat: Any = None
+    last_t: float = 0.0            # s (monotonic) of its last HEARTBEAT or state
 
     @property
     def consistent(self) -> bool:
@@ -143,8 +145,10 @@ class PeerAdmission:
     reported (``notify``, once) and neither is taken: signing decides then (a signed link takes
     no unsigned frame, so this is not used there)."""
 
-    def __init__(self, notify: Callable[[str], None] | None = None, target_system: int | None = None):
+    def __init__(self, notify: Callable[[str], None] | None = None, target_system: int | None = None,
+                 clock=time.monotonic):
         self.notify = notify
+        self._clock = clock
         self.target_system = target_system
         self.candidates: OrderedDict[tuple, Candidate] = OrderedDict()
         self.vehicle: tuple | None = None          # the admitted address
@@ -167,11 +171,13 @@ class PeerAdmission:
         if c is not None:
             c.heartbeats += 1
             c.last_heartbeat = msg
+            c.last_t = self._clock()
 
     def state(self, addr, msg, ok: bool) -> None:
         c = self.candidates.get(addr)       # state before any HEARTBEAT from there says nothing
         if c is None or (c.system_id, c.component_id) != (msg.get_srcSystem(), msg.get_srcComponent()):
             return
+        c.last_t = self._clock()
         if ok:
             c.good_states += 1
         else:
@@ -182,8 +188,11 @@ class PeerAdmission:
         c = self.candidates.get(addr)
         if c is None or not c.consistent:
             return None
+        # A sender gone quiet (a vehicle that restarted on another port) claims nothing any more.
+        now = self._clock()
         rivals = tuple(o.addr for o in self.candidates.values()
-                       if o.addr != addr and o.system_id == c.system_id and o.claims)
+                       if o.addr != addr and o.system_id == c.system_id and o.claims
+                       and now - o.last_t < CLAIM_HOLD_S)
         if rivals:
             self.rivals = (addr, *rivals)
             key = frozenset(self.rivals)
