@@ -132,7 +132,7 @@ def main(argv=None) -> int:
     sweep_trials = 40 if smoke else args.sweep_trials
     seconds = 0.2 if smoke else 5.0
     flight_s = 0.5 if smoke else FLIGHT_S
-    spec = sweep_spec(sweep_trials, 20 if smoke else 1250, flight_s=flight_s)
+    spec = sweep_spec(sweep_trials, 20 if smoke else min(1250, max(1, sweep_trials // 8)), flight_s=flight_s)
     rows = []
     la = load()
     sc = scalar_rates(spec, 0.2 if smoke else 4.0)
