@@ -11,8 +11,9 @@ flight stacks.
   string, ``sim_vehicle.vehicle_file`` the vehicle file both ends read, ``sim_vehicle.sync`` the
   ``sync`` a flight against it takes, ``sim_vehicle.truth()`` where the simulated vehicle really
   was. Real time by default; the marker ``@pytest.mark.sim_vehicle(vehicle=PATH, sim={...},
-  lockstep=True, speed=N, seed=N)`` chooses the vehicle file, its ``[sim]`` table (mass_scale,
-  wind, noise...: the simulated vehicle's differences from the design) and the clock.
+  flight={...}, lockstep=True, speed=N, seed=N)`` chooses the vehicle file, its ``[sim]`` table
+  (mass_scale, wind, noise...: the simulated vehicle's differences from the design), keys of its
+  ``[flight]`` table (take-off altitude, envelope, state_max_age_s...) and the clock.
 - ``sim_vehicle_factory``: ``sim_vehicle_factory(vehicle=..., sim={...}, lockstep=True)`` for
   several simulators in one test or options chosen in the test body; each stopped after it.
 
@@ -77,8 +78,8 @@ SIM_READY_TIMEOUT_S = 60.0      # a busy 2-core machine starts Python, numpy and
 
 def pytest_configure(config) -> None:
     config.addinivalue_line(
-        "markers", f"{SIM_MARKER}(vehicle=None, sim=None, lockstep=False, speed=None, seed=0): "
-        "the sim_vehicle fixture's vehicle file, [sim] table and clock")
+        "markers", f"{SIM_MARKER}(vehicle=None, sim=None, flight=None, lockstep=False, speed=None, seed=0): "
+        "the sim_vehicle fixture's vehicle file, its [sim] table and [flight] keys, and the clock")
 
 
 @dataclass(frozen=True)
@@ -173,18 +174,26 @@ class SimVehicle:
         return read_truth(self.log_dir / "state.csv")
 
 
-def _write_vehicle_file(vehicle: str | Path | None, sim: dict | None, workdir: Path) -> Path:
-    """The vehicle file to fly: ``vehicle`` (default the demo's x500) with ``sim`` as its [sim] table."""
+def _write_vehicle_file(vehicle: str | Path | None, sim: dict | None, flight: dict | None,
+                        workdir: Path) -> Path:
+    """The vehicle file to fly: ``vehicle`` (default the demo's x500) with ``sim`` as its [sim]
+    table and the keys of ``flight`` set in its [flight] table."""
     from .cli.demo import DEFAULT_CONFIG, resolve_config
     path = Path(resolve_config(str(vehicle) if vehicle is not None else DEFAULT_CONFIG))
-    if sim is None:
+    if sim is None and not flight:
         return path
     import tomlkit
     doc = tomlkit.parse(path.read_text(encoding="utf-8"))
-    table = tomlkit.table()
-    for key, value in sim.items():
-        table[key] = value
-    doc["sim"] = table
+    if sim is not None:
+        table = tomlkit.table()
+        for key, value in sim.items():
+            table[key] = value
+        doc["sim"] = table
+    if flight:
+        if "flight" not in doc:
+            doc["flight"] = tomlkit.table()
+        for key, value in flight.items():
+            doc["flight"][key] = value
     out = workdir / path.name
     out.write_text(tomlkit.dumps(doc), encoding="utf-8")
     return out
@@ -195,10 +204,11 @@ def sim_vehicle_factory(tmp_path):
     started: list[SimVehicle] = []
 
     def start(vehicle: str | Path | None = None, sim: dict | None = None, lockstep: bool = False,
-              speed: float | None = None, seed: int = 0, step_ms: float | None = None) -> SimVehicle:
+              speed: float | None = None, seed: int = 0, step_ms: float | None = None,
+              flight: dict | None = None) -> SimVehicle:
         workdir = tmp_path / f"sim_vehicle{len(started)}"
         workdir.mkdir(parents=True, exist_ok=True)
-        v = SimVehicle(_write_vehicle_file(vehicle, sim, workdir), workdir, lockstep=lockstep, speed=speed,
+        v = SimVehicle(_write_vehicle_file(vehicle, sim, flight, workdir), workdir, lockstep=lockstep, speed=speed,
                        seed=seed, step_ms=step_ms)
         started.append(v)
         return v

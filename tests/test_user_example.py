@@ -8,7 +8,9 @@ import pytest
 import offboard
 
 
-@pytest.mark.sim_vehicle(lockstep=True, sim={"mass_scale": 1.1, "estimator_settle": 0.3})
+# state_max_age_s 0.5: a busy test machine can stall a process for a tenth of a second
+@pytest.mark.sim_vehicle(lockstep=True, sim={"mass_scale": 1.1, "estimator_settle": 0.3},
+                         flight={"state_max_age_s": 0.5})
 def test_hover_holds_altitude(sim_vehicle, tmp_path):
     result = offboard.fly(sim_vehicle.vehicle_file, sim_vehicle.connection, mode="rates",
                           trajectory="hover", sync=sim_vehicle.sync, log_dir=tmp_path / "log")
@@ -21,7 +23,7 @@ def test_hover_holds_altitude(sim_vehicle, tmp_path):
 
 
 def test_waypoints_from_the_api_are_flown(sim_vehicle_factory, tmp_path):
-    sim = sim_vehicle_factory(lockstep=True, sim={"estimator_settle": 0.3})
+    sim = sim_vehicle_factory(lockstep=True, sim={"estimator_settle": 0.3}, flight={"state_max_age_s": 0.5})
     square = [(1.0, 0.0, 2.0), (1.0, 1.0, 2.0, 0.5), (0.0, 0.0, 2.0)]
     result = offboard.fly(sim.vehicle_file, sim.connection, mode="rates", waypoints=square,
                           sync=sim.sync, log_dir=tmp_path / "log", echo=lambda line: None)
