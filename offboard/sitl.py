@@ -24,6 +24,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from .children import die_with_parent
+
 
 class SitlUnavailable(RuntimeError):
     """No SITL command is configured (the environment variable is unset or names nothing)."""
@@ -151,9 +153,10 @@ class SitlInstance:
         for k, v in self.params.items():
             argv += ["-p", f"{k}={v}"]
         self._log = open(self.log_path, "wb")
-        # Its own session: a Ctrl-C at the terminal is ours to handle; we stop it by PID.
+        # Its own session: a Ctrl-C at the terminal is ours to handle; we stop it by PID. It dies
+        # with the thread that started it, so start it from one that lives as long as it should.
         self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
+                                     start_new_session=True, preexec_fn=die_with_parent)
         return self
 
     def wait_ready(self, timeout_s: float | None = None) -> None:
