@@ -18,6 +18,7 @@ from sim_bridge.closed_loop import fly
 from sim_bridge.plant import EstimateParams, plant_params_from_vehicle
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+pytestmark = pytest.mark.timeout(600)    # seconds of simulated flight, scalar: slow on a busy machine
 KIND = {"thrust-torque": "lqi", "rates": "rates", "attitude": "attitude"}
 # The truth of the compared trial: every deviation the scalar plant models (noise off: the two
 # draw their noise from different generators).

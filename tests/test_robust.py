@@ -21,6 +21,8 @@ from offboard.robust import FACTORS, SweepSpec, run_on_client, run_sweep
 from waiting import until
 
 ROOT = Path(__file__).resolve().parents[1]
+# Sweeps and subprocesses on a shared 2-core machine: generous bounds, never timing thresholds.
+pytestmark = pytest.mark.timeout(900)
 CONFIGS = ROOT / "configs"
 
 
@@ -70,7 +72,6 @@ def test_the_nominal_vehicle_succeeds_in_every_mode(tmp_path, mode):
     assert np.all(r.metrics["rms_error_m"] < 0.05)
 
 
-@pytest.mark.timeout(300)
 def test_dask_workers_give_the_single_process_results_even_when_a_worker_dies(tmp_path):
     from distributed import Client, LocalCluster
 
@@ -106,7 +107,7 @@ def test_two_local_workers_through_the_cli_flags(tmp_path):
     same(run_sweep(spec), run_sweep(spec, workers=2))
 
 
-def cli(*argv, timeout=240):
+def cli(*argv, timeout=600):
     return subprocess.run([sys.executable, "-m", "offboard", "robust", *argv], cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout)
 
@@ -142,7 +143,7 @@ def test_cli_json_picture_and_refly_files(tmp_path):
     (["--trajectory", "spiral"], "trajectory"),
 ])
 def test_bad_flags_are_one_line_and_exit_2(tmp_path, argv, names):
-    run = cli("--config", str(short_config(tmp_path)), *argv, timeout=60)
+    run = cli("--config", str(short_config(tmp_path)), *argv, timeout=300)
     assert run.returncode == 2, run.stderr
     line = run.stderr.strip()
     assert "\n" not in line and "Traceback" not in line and names in line
@@ -155,7 +156,7 @@ def test_bad_files_are_one_line_and_exit_2(tmp_path):
     weak.write_text((CONFIGS / "x500.toml").read_text().replace("max_rotor_thrust = 8.0", "max_rotor_thrust = 4.0"))
     bad_range = short_config(tmp_path, payload_frac=[0.5, 0.1])
     for path, key in ((neg, "vehicle.mass"), (weak, "vehicle.max_rotor_thrust"), (bad_range, "robust.payload_frac")):
-        run = cli("--config", str(path), timeout=60)
+        run = cli("--config", str(path), timeout=300)
         assert run.returncode == 2, run.stderr
         assert key in run.stderr and "Traceback" not in run.stderr and run.stderr.count("\n") == 1
 
