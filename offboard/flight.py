@@ -734,7 +734,7 @@ class Flight:
                     self._own_landing(s, t_v, f"the vehicle refused AUTO.LAND ({res.describe()})")
                     return
                 self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
-            if st.mode == LAND_MODE and st.armed:
+            if st.mode == LAND_MODE:            # (a quick vehicle may already have landed and disarmed)
                 self._handover = "done"
                 self._handover_wall = time.monotonic()
                 self.result.touchdown["handover_height_m"] = float(self._home.position_ned_m[2] - s.state.position_ned_m[2])
@@ -743,7 +743,7 @@ class Flight:
             elif time.monotonic() > self._confirm_deadline:
                 self._own_landing(s, t_v, f"the HEARTBEAT never showed AUTO.LAND (it shows {st.mode.name})")
         elif self._handover == "done":
-            if st.landed_state == LANDED_STATE_ON_GROUND:
+            if st.landed_state == LANDED_STATE_ON_GROUND or not st.armed:
                 self.result.touchdown.update({"by": "the vehicle's land detector (AUTO.LAND)",
                                               "height_m": float(self._home.position_ned_m[2] - s.state.position_ned_m[2]),
                                               "landed_state": st.landed_state})
@@ -767,7 +767,8 @@ class Flight:
     def _check_mode(self, st, ph: Phase) -> None:
         if ph in (Phase.TOUCHDOWN, Phase.DISARM):
             return      # the vehicle may disarm by itself once it detects the landing
-        if ph is Phase.LAND and (self._handover == "pending" and st.mode in (LAND_MODE, OFFBOARD) and st.armed
+        if ph is Phase.LAND and (self._handover == "pending" and (st.mode == OFFBOARD and st.armed
+                                                                  or st.mode == LAND_MODE)
                                  or self._handover == "done" and st.mode == LAND_MODE):
             return      # our handover to its AUTO.LAND
         if st.mode != OFFBOARD or not st.armed:

@@ -38,8 +38,9 @@ def test_sigint_lands_disarms_and_flushes_the_logs(tmp_path):
         result = json.loads(out)
         assert result["reason"] == "INTERRUPTED"
         phases = [p["phase"] for p in result["phases"]]
-        assert phases[-4:] == ["land", "touchdown", "disarm", "done"] and "track" in phases
-        assert "landing here" in err
+        # The vehicle lands the last metre itself (AUTO.LAND) and may disarm before we ask.
+        assert phases[-4:] == ["land", "touchdown", "disarm", "done"] or phases[-3:] == ["land", "touchdown", "done"]
+        assert "track" in phases and "landing here" in err
         assert sim.wait_status(lambda d: d["landed"] and not d["armed"], 5.0), sim.last
         check_logs(log_dir)
     finally:
