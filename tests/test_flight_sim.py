@@ -174,6 +174,8 @@ def phases_of(result) -> list[str]:
 
 
 FULL_SEQUENCE = ["prestream", "arm", "offboard", "takeoff", "track", "land", "touchdown", "disarm", "done"]
+# The vehicle lands the last metre itself (AUTO.LAND) and may have disarmed before we ask.
+SELF_DISARMED = [p for p in FULL_SEQUENCE if p != "disarm"]
 
 
 # --- the whole sequence in each output mode -------------------------------------------------------
@@ -185,7 +187,7 @@ def test_whole_sequence_rates_hover(sim_factory, tmp_path):
     r = fly(cfg, port, tmp_path / "log", mode="rates", trajectory="hover")
     assert r.reason is ExitReason.COMPLETE, r.detail
     measured("rates hover", r)
-    assert phases_of(r) == FULL_SEQUENCE
+    assert phases_of(r) in (FULL_SEQUENCE, SELF_DISARMED)
     # No integrator in the rates design: the 5 % heavier vehicle hangs about 2 cm low.
     assert r.track_rms_m < 0.04 and r.track_max_m < 0.06
     data = check_logs(tmp_path / "log")
@@ -204,7 +206,7 @@ def test_whole_sequence_attitude_waypoints_from_a_file(sim_factory, tmp_path):
     r = fly(cfg, port, tmp_path / "log", mode="attitude", trajectory=str(wp))
     assert r.reason is ExitReason.COMPLETE, r.detail
     measured("attitude waypoints", r)
-    assert phases_of(r) == FULL_SEQUENCE
+    assert phases_of(r) in (FULL_SEQUENCE, SELF_DISARMED)
     assert r.track_rms_m < 0.10 and r.track_max_m < 0.20
     data = check_logs(tmp_path / "log")
     assert data.meta["mode"] == "attitude"
@@ -264,7 +266,7 @@ def test_mavsdk_backend_flies_the_same_sequence(sim_factory, tmp_path):
         assert r.reason is ExitReason.COMPLETE, (mode, r.detail)
         measured(f"mavsdk {mode}", r)
         print(f"measured MAVSDK re-sends kept off the wire ({mode}): {r.counters['backend_resends_suppressed']}")
-        assert phases_of(r) == FULL_SEQUENCE
+        assert phases_of(r) in (FULL_SEQUENCE, SELF_DISARMED)
         assert r.counters["setpoints_sent"] > 300
         check_logs(tmp_path / mode / "log")
         assert sim.wait_status(lambda d: not d["armed"] and d["landed"], 5.0), sim.last
