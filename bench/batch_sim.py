@@ -155,7 +155,7 @@ def main(argv=None) -> int:
               "scaling_1_to_2_workers": (sweeps[1]["vehicle_steps_per_s"] / sweeps[0]["vehicle_steps_per_s"]
                                          if len(sweeps) == 2 else None),
               "numba_over_numpy": batch[0]["vehicle_steps_per_s"] / batch[1]["vehicle_steps_per_s"]}
-    path = write_result("batch_sim", result, args.out)
+    path = write_result("batch_sim", result, args.out, args.smoke)
     if args.json:
         print(json.dumps(result))
     else:

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import RESULTS_DIR, summarize, table, write_result
+from bench.common import summarize, table, write_result
 from offboard import trajectory as traj_mod
 from offboard.config import load_config
 from offboard.envelope import FlightConfig
@@ -398,13 +398,8 @@ def main(argv: list[str] | None = None) -> int:
                        ("truth_rms_m_spread", "range", "s"), ("max_tilt_deg", "tilt deg", ".1f"),
                        ("times_below_px4", "x below PX4", ".1f"), ("sim_vs_px4", "sim/PX4", ".2f")]),
           file=sys.stderr)
-    if args.smoke:
-        out = args.out
-    else:
-        out = args.out or RESULTS_DIR / ("px4_tracking_heavy.json" if args.heavy else "px4_tracking.json")
-    if out is not None:
-        path = write_result("px4_tracking", doc, out)
-        print(f"px4_tracking: wrote {path}", file=sys.stderr)
+    path = write_result("px4_tracking_heavy" if args.heavy else "px4_tracking", doc, args.out, args.smoke)
+    print(f"px4_tracking: wrote {path}", file=sys.stderr)
     if args.json:
         print(json.dumps(doc, allow_nan=False, default=float))
     return 0 if all(s["complete"] == s["runs"] for s in summary.values()) else 1

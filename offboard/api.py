@@ -53,7 +53,8 @@ def design_gains(vehicle: Config | str | Path, kind: str | None = None,
     """
     import dataclasses
 
-    from .design import design_from_config, load_or_design
+    from .design import design_from_config
+    from .gains_file import load_or_design
     cfg = vehicle if isinstance(vehicle, Config) else load_config(vehicle)
     if rate_hz is not None:
         if not 1.0 <= float(rate_hz) <= 1000.0:

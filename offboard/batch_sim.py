@@ -27,11 +27,11 @@ from __future__ import annotations
 
 import importlib.util
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from .controller import ERROR_NAMES, SAT_TOL, Controller
+from .controller import SAT_TOL, Controller
 from .inner_loops import RATE_INTEGRAL_LIMIT, cascade_gains
 from .model import allocation_matrix
 
@@ -480,9 +480,44 @@ class BatchController:
         self.mt = np.asarray(ctl._max_torques, dtype=float)
         self.ex_max, self.ey_max = ctl.max_position_error_m
         self.rates_ff = ctl.mode == "rates" and ctl.feedforward
+        if ctl.hover_estimator is not None:
+            raise ValueError("the batch law has no hover-thrust estimator: set [controller] "
+                             "hover_thrust_estimate = false for a sweep")
+        # The scalar EstimateConditioner per trial: velocity bias from the position, and resets.
+        self.vel_tau_s = ctl.conditioner.tau_s
+        self.jump_m = ctl.conditioner.jump_m
+        self.reset()
 
     def reset(self) -> None:
         self.integral[:] = 0.0
+        self.bias = np.zeros((3, self.n))
+        self.ref_offset = np.zeros((3, self.n))
+        self._last = None                      # (6, N) position and velocity of the last tick
+
+    def keep(self, ok: np.ndarray) -> None:
+        """Only the trials ``ok`` (a boolean mask) fly on."""
+        self.integral, self.bias, self.ref_offset = self.integral[:, ok], self.bias[:, ok], self.ref_offset[:, ok]
+        if self._last is not None:
+            self._last = self._last[:, ok]
+        self.n = int(np.count_nonzero(ok))
+
+    def _condition(self, pn, pe, pd, vn, ve, vd, dt_s: float):
+        """offboard.estimate.EstimateConditioner.update over trials: the velocity to feed back, and
+        the reference offset moved by any estimator reset."""
+        last, b = self._last, self.bias
+        if last is not None and dt_s > 0.0:
+            lx, ly, lz, lvx, lvy, lvz = last
+            jx = pn - lx - 0.5 * (vn + lvx) * dt_s
+            jy = pe - ly - 0.5 * (ve + lvy) * dt_s
+            jz = pd - lz - 0.5 * (vd + lvz) * dt_s
+            jump = jx * jx + jy * jy + jz * jz > self.jump_m * self.jump_m
+            self.ref_offset += np.where(jump, np.stack([jx, jy, jz]), 0.0)
+            if self.vel_tau_s > 0.0:
+                k = min(1.0, dt_s / self.vel_tau_s)
+                for i, (v, x, lx_) in enumerate(((vn, pn, lx), (ve, pe, ly), (vd, pd, lz))):
+                    b[i] = np.where(jump, b[i], b[i] + k * ((v - (x - lx_) / dt_s) - b[i]))
+        self._last = np.stack([pn, pe, pd, vn, ve, vd])
+        return vn - b[0], ve - b[1], vd - b[2]
 
     def command(self, est: np.ndarray, k: int, ref: RefTable, dt_s: float):
         c_ = self.ctl
@@ -496,6 +531,9 @@ class BatchController:
         theta = np.arcsin(np.clip(2.0 * (qw * qy - qz * qx), -1.0, 1.0))
         psi = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
         c, s = np.cos(psi), np.sin(psi)
+        vn, ve, vd = self._condition(pn, pe, pd, vn, ve, vd, dt_s)
+        off = self.ref_offset
+        xr, yr, zr = xr + off[0], yr + off[1], zr + off[2]
         dxn, dyn = pn - xr, pe - yr
         ex, ey, ez = c * dxn + s * dyn, -s * dxn + c * dyn, pd - zr
         dvn, dve = vn - vxr, ve - vyr
@@ -505,6 +543,10 @@ class BatchController:
         ex = np.clip(ex, -self.ex_max, self.ex_max)
         ey = np.clip(ey, -self.ey_max, self.ey_max)
         if c_.feedforward:
+            kv = c_.kv_m           # drag: the thrust also pushes k_v v_ref against the air
+            if kv:
+                jn, je, jd = jn + kv * an, je + kv * ae, jd + kv * ad
+                an, ae, ad = an + kv * vxr, ae + kv * vyr, ad + kv * vzr
             af, ar_ = c * an + s * ae, -s * an + c * ae
             vzf = c_.g - ad
             t_ff = c_.m * np.sqrt(af * af + ar_ * ar_ + vzf * vzf)
@@ -532,6 +574,7 @@ class BatchController:
         else:
             zero = np.zeros(self.n)
             t_ff, phi_ref, theta_ref = zero + c_.m * c_.g, zero, zero
+            phi_rate = theta_rate = zero
             p_ref, q_ref, r_ref = zero, zero, zero + yaw_rate_ref
         full = [ex, ey, ez, phi - phi_ref, theta - theta_ref, e_psi, evx, evy, evz,
                 p - p_ref, q - q_ref, r - r_ref]
@@ -546,8 +589,12 @@ class BatchController:
             U[2] += q_ref
             U[3] += r_ref
         elif self.mode == "attitude":
-            U[1] += phi_ref
-            U[2] += theta_ref
+            U[1] += phi_ref + c_.attitude_lag_s * phi_rate
+            U[2] += theta_ref + c_.attitude_lag_s * theta_rate
+        elif self.mode == "thrust-torque" and c_.kw and c_.feedforward:
+            U[1] += c_.kw * p_ref
+            U[2] += c_.kw * q_ref
+            U[3] += c_.kw * r_ref
         finite = np.isfinite(U).all(axis=0)
         U[:, ~finite] = 0.0
         U[0, ~finite] = c_.m * c_.g
@@ -580,14 +627,14 @@ class BatchController:
             lim = c_.max_rate_rad_s
             pqr = np.clip(U[1:4], -lim, lim)
             att_sat = (pqr != U[1:4]).any(axis=0)
-            return np.vstack([t / c_.max_collective_n, pqr]), thrust_sat | att_sat
+            return np.vstack([t * c_.thrust_per_n, pqr]), thrust_sat | att_sat
         lim = c_.max_tilt_rad
         ph = np.clip(U[1], -lim, lim)
         th = np.clip(U[2], -lim, lim)
         att_sat = (ph != U[1]) | (th != U[2])
         ph, th = retilt(ph, th, psi - yaw_ref)
         quat = euler_to_quat(ph, th, np.full_like(ph, yaw_ref))
-        return np.vstack([t / c_.max_collective_n, quat]), thrust_sat | att_sat
+        return np.vstack([t * c_.thrust_per_n, quat]), thrust_sat | att_sat
 
 
 def retilt(phi: np.ndarray, theta: np.ndarray, dpsi: np.ndarray):
@@ -898,8 +945,7 @@ class BatchClosedLoop:
                 w = self.subset(act)
                 x, rotors, cmd, gust = x[:, ok], rotors[:, ok], cmd[:, ok], gust[:, ok]
                 hist = np.ascontiguousarray(hist[:, :, ok])
-                bc.integral = bc.integral[:, ok]
-                bc.n = len(act)
+                bc.keep(ok)
                 fs.i_rate = fs.i_rate[:, ok]
                 if not len(act):
                     break

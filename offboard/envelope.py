@@ -45,6 +45,7 @@ FLIGHT_SCHEMA = {
     "connect_timeout_s": Field("float", default=15.0, checks=(positive,)),
     "arm_timeout_s": Field("float", default=10.0, checks=(positive,)),
     "busy_poll_us": Field("float", default=0.0, checks=(in_range(0.0, 1e6),)),
+    "check_path_before_arming": Field("bool", default=True),
 }
 
 
@@ -73,6 +74,9 @@ class FlightConfig:
     # Poll the link without sleeping from this long (µs) before each state is due (pymavlink
     # link); 0 sleeps until a datagram comes. Costs about busy_poll_us x rate of a core.
     busy_poll_us: float = 0.0
+    # The reference path is checked against the envelope before anything arms. false flies a
+    # path that leaves it, for the in-flight envelope failsafe to stop (its tests): said loudly.
+    check_path_before_arming: bool = True
 
     def options_for(self, trajectory: str) -> dict[str, Any]:
         """The options ``trajectory_options`` gives the named shape (a file: its "file" entry)."""

@@ -359,7 +359,7 @@ class Flight:
         except ValueError as e:
             raise _Stop(ExitReason.REFUSED, f"bad trajectory {self.trajectory_spec!r}: {e}") from None
         outside = trajectory_outside(fc, self._home, self._trajectory)
-        if outside:      # from where the vehicle stands: before anything is armed
+        if outside and fc.check_path_before_arming:      # from where the vehicle stands: before anything is armed
             self.result.in_envelope = False
             raise _Stop(ExitReason.ENVELOPE, f"not flying {self.trajectory_spec}: {outside}; nothing was armed")
         self._takeoff = traj_mod.takeoff(self._home.position_ned_m, fc.takeoff_altitude_m,

@@ -32,6 +32,9 @@ def px4_config(tmp_path: Path, **flight) -> Path:
     flight.setdefault("settle_s", 0.5)
     for key, value in flight.items():
         text, n = re.subn(rf"^{key} = [^#\n]*", f"{key} = {json.dumps(value)}  ", text, flags=re.M)
+        if n == 0:           # a key the file leaves at its default
+            text, n = re.subn(r"^\[flight\][^\n]*\n", lambda m: f"{m.group(0)}{key} = {json.dumps(value)}\n", text,
+                              flags=re.M)
         assert n == 1, key
     p = tmp_path / "px4.toml"
     p.write_text(text)
@@ -172,8 +175,9 @@ def test_px4_takes_over_when_the_controller_is_killed_mid_flight(px4_sitl, tmp_p
 
 
 def test_px4_geofence_breach_fails_safe(px4_sitl, tmp_path):
-    # The figure-8 reaches 1.5 m north; the fence is 0.8 m north of the start.
-    cfg = px4_config(tmp_path, geofence_north_m=[-10.0, 0.8])
+    # The figure-8 reaches 1.5 m north; the fence is 0.8 m north of the start. The path is
+    # refused before arming unless the pre-flight path check is turned off by name.
+    cfg = px4_config(tmp_path, geofence_north_m=[-10.0, 0.8], check_path_before_arming=False)
     p, result, log_dir = run(cfg, px4_sitl, tmp_path, "--mode", "rates", name="fence")
     assert p.returncode == 7 and result["reason"] == "ENVELOPE" and "north" in result["detail"]
     assert result["failsafe_action"].startswith("land: ") and "accepted" in result["failsafe_action"]

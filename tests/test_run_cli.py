@@ -56,7 +56,7 @@ def test_unknown_trajectory_is_a_config_error(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     # The file the flight was set up from, the flag, the problem (the name is not a path).
     assert err == f"offboard: error: {cfg}: --trajectory: 'spiral' is not a trajectory: give one of " \
-                  "hover, circle, figure8 or a waypoint file ending in .toml or .csv", err
+                  "hover, circle, figure8, a waypoint file ending in .toml or .csv, or waypoints:N,E,ALT;N,E,ALT...", err
 
 
 def test_no_vehicle_is_a_clear_message(tmp_path, capsys):

@@ -70,9 +70,11 @@ def test_sigterm_to_the_service_command_lands_and_disarms(tmp_path):
         out, err = signal_when(proc, tracking, signal.SIGTERM, 60.0, "in the track phase")
         assert proc.returncode == 130, err
         result = json.loads(out)
-        assert [p["phase"] for p in result["phases"]][-4:] == ["land", "touchdown", "disarm", "done"]
+        phases = [p["phase"] for p in result["phases"]]
+        # The vehicle lands the last metre itself (AUTO.LAND) and may disarm before we ask.
+        assert phases[-4:] == ["land", "touchdown", "disarm", "done"] or phases[-3:] == ["land", "touchdown", "done"]
         assert "landed and disarmed after the interrupt" in result["detail"]
-        assert sim.wait_status(lambda d: d["landed"] and not d["armed"], 10.0), sim.last
+        assert sim.wait_status(lambda d: d["landed"] and not d["armed"], 30.0), sim.last
         flights = list((tmp_path / "logs").glob("flight-*"))
         assert len(flights) == 1 and (flights[0] / "result.json").exists()
     finally:

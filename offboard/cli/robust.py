@@ -110,7 +110,7 @@ def build_spec(args):
     import dataclasses
 
     from ..batch_sim import Envelope, resolve_backend
-    from ..design import load_or_design
+    from ..gains_file import load_or_design
     from ..envelope import FlightConfig
     from ..robust import FACTORS, Criteria, SweepSpec, check_hover, resolve_ranges, robust_table, sim_centre
     from .run import pick_design_kind
@@ -155,7 +155,7 @@ def build_spec(args):
 
 def main(args) -> int:
     from ..robust import (FACTORS, FAILURE_NAMES, linear_margins, ramp_summary, refly_file, run_sweep,
-                          simulate_shard, summary, worst_trials, write_text_atomic)
+                          simulate_shard, summary, write_text_atomic)
 
     cfg, spec, dataclasses = build_spec(args)
     out_dir = Path(args.out)

@@ -213,7 +213,10 @@ def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str =
     except ValueError as e:
         raise ConfigError(cfg.path, "flight.trajectory_options", f"trajectory {trajectory!r}: {e}") from None
     why = trajectory_outside(fc, Home(np.zeros(3)), traj)
-    if why:
+    if why and not fc.check_path_before_arming:
+        print(f"offboard: WARNING: {cfg.path}: flight.check_path_before_arming = false: flying {trajectory} "
+              f"although {why}; the in-flight envelope will stop it", file=sys.stderr)
+    elif why:
         raise ConfigError(cfg.path, flag if trajectory != fc.trajectory else "flight.trajectory",
                           f"{trajectory}: {why}; nothing was armed")
 
