@@ -298,6 +298,8 @@ def test_a_busy_poll_reads_only_what_waits():
         tr._stop.set()
         for t in tr._threads:
             t.join(2.0)
+        # What the receive thread had not read yet when it stopped (the last state's frames).
+        assert until(lambda: tr.poll() == 0, 5.0)
         reads = []
         recv = tr._conn.recv
         tr._conn.recv = lambda *a: reads.append(1) or recv(*a)
