@@ -82,8 +82,12 @@ def _quiet_mavsdk_logs() -> None:
             return
         _logs_quieted = True
 
+    # "Sending message failed": on a raw:// connection MAVSDK logs it when a frame of its own
+    # leaves before its raw-bytes subscription is live inside its threads (seen under load even
+    # with the subscription made first). Nothing is lost: every frame it hands us is written and
+    # counted by our transport, which reports its own send errors.
     def on_log(level, message, _file, _line) -> bool:
-        if level >= LogLevel.WARN and "raw connection" not in message:
+        if level >= LogLevel.WARN and "raw connection" not in message and "Sending message failed" not in message:
             print(f"mavsdk: {level.name.lower()}: {message}", file=sys.stderr)
         return True
 
