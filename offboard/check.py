@@ -186,7 +186,8 @@ def inspect_vehicle(connection: str, listen_s: float = 3.0, timeout_s: float = 1
     what it is and whether it is ready. Sends our HEARTBEAT, one REQUEST_MESSAGE and parameter
     reads; no command that moves, arms or changes the vehicle. Raises
     :class:`offboard.link.NoHeartbeatError` when no vehicle answers."""
-    from .link.transport import Commander, Transport
+    from .link.commander import Commander
+    from .link.transport import Transport
     tr = Transport(connection, baud=baud, target_system=target_system, signing_key=signing_key)
     col = _Collector(tr)
     tr.handlers.append(col)

@@ -6,14 +6,16 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bench.loop_latency import ROOT, bench_config, contender_argv, free_udp_port
 from bench.vehicle import BenchVehicle
-from offboard.link.datagram import _is_heartbeat
+from offboard.link.datagram import MSG_ID_HEARTBEAT
+from offboard.link.fastpath import frame_msg_id
 
 
 def test_heartbeat_is_recognised_from_the_header():
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     hb = bytes(mavlink2.MAVLink_heartbeat_message(2, 12, 29, 0, 3, 3).pack(mav))
     att = bytes(mavlink2.MAVLink_attitude_quaternion_message(1, 1, 0, 0, 0, 0, 0, 0).pack(mav))
-    assert _is_heartbeat(hb) and not _is_heartbeat(att) and not _is_heartbeat(b"\xfd\x00")
+    assert frame_msg_id(hb) == MSG_ID_HEARTBEAT and frame_msg_id(att) != MSG_ID_HEARTBEAT
+    assert frame_msg_id(b"\xfd\x00") == -1
 
 
 def test_a_vehicle_streaming_at_1khz_before_we_connect_is_found(tmp_path):

@@ -118,3 +118,22 @@ def test_set_actuator_control_target_is_pymavlinks_frame(t, group, ts, tc, contr
         sender(sysid, compid, seq))
     got = fp.encode_set_actuator_control_target(t, group, ts, tc, controls, seq, sysid, compid)
     assert got == bytes(expected)
+
+
+def test_one_reader_of_frame_ids_for_mavlink_2_1_and_signed_frames_back_to_back():
+    """The id reader the UDP admission (HEARTBEAT first?) and the MAVSDK gate (a setpoint among
+    MAVSDK's bytes?) both use, against frames pymavlink packs."""
+    from pymavlink.dialects.v10 import common as mavlink1
+    mav2 = sender()
+    hb2 = bytes(mavlink.MAVLink_heartbeat_message(2, 12, 29, 0, 3, 3).pack(mav2))
+    mav1 = mavlink1.MAVLink(None, srcSystem=1, srcComponent=1)
+    att1 = bytes(mavlink1.MAVLink_attitude_quaternion_message(1, 1, 0, 0, 0, 0, 0, 0).pack(mav1))
+    signed = sender()
+    signed.signing.secret_key = bytes(32)
+    signed.signing.sign_outgoing = True
+    sat = bytes(mavlink.MAVLink_set_attitude_target_message(1, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5).pack(signed))
+    assert sat[2] & fp.IFLAG_SIGNED                      # really signed: 13 bytes more
+    assert fp.frame_msg_id(hb2) == 0 and fp.frame_msg_id(att1) == 31 and fp.frame_msg_id(sat) == 82
+    assert fp.frame_ids(hb2 + att1 + sat + hb2) == [0, 31, 82, 0]
+    assert fp.frame_ids(sat + b"\x00garbage" + hb2) == [82]   # up to the first byte that starts no frame
+    assert fp.frame_ids(b"") == [] and fp.frame_ids(hb2[:5]) == []

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..frames import euler_to_quat, quat_to_rot
 from ..state import VehicleState
+from .counters import LinkCounters
 
 # ATTITUDE is used only while ATTITUDE_QUATERNION has not been seen for this long (s): both
 # carry the same estimate and taking both would count one measurement twice.
@@ -45,8 +46,11 @@ class StateSample:
 class StateAssembler:
     """Thread-safe store of the latest attitude, rates, position and velocity."""
 
-    def __init__(self, clock=time.monotonic):
+    def __init__(self, clock=time.monotonic, counters: LinkCounters | None = None):
         self._clock = clock
+        # Where the messages dropped here are counted (rx_rejected, out_of_order): the link's own
+        # counters, so that its snapshot and refusal reports see them as they happen.
+        self.counters = counters if counters is not None else LinkCounters()
         # Feeding takes the plain lock (no Python-level Condition frames on the hot path) and
         # notifies only when a thread waits in wait_fresh (the MAVSDK backend's loop).
         self._lock = threading.Lock()
@@ -62,8 +66,16 @@ class StateAssembler:
         self._att_n = self._pos_n = 0
         self._quat_source_t = -math.inf
         self._lpn_t = -math.inf
-        self.rejected = 0                # messages with NaN/inf fields, dropped
-        self.out_of_order = 0            # parts older than the newest taken, dropped
+
+    @property
+    def rejected(self) -> int:
+        """Messages with NaN/inf fields (or an unusable quaternion), dropped."""
+        return self.counters.rx_rejected
+
+    @property
+    def out_of_order(self) -> int:
+        """Parts older than the newest taken, dropped."""
+        return self.counters.out_of_order
 
     # --- feeding (receive thread) --------------------------------------------------------
 
@@ -76,7 +88,7 @@ class StateAssembler:
         p, q, r = map(float, rates_frd_rad_s)
         n2 = qw * qw + qx * qx + qy * qy + qz * qz
         if not math.isfinite(n2 + p + q + r) or n2 < 1e-12:
-            self.rejected += 1
+            self.counters.rx_rejected += 1
             return
         n = math.sqrt(n2)
         quat_t, rates_t = (qw / n, qx / n, qy / n, qz / n), (p, q, r)
@@ -87,7 +99,7 @@ class StateAssembler:
             elif now - self._quat_source_t < PREFERRED_SOURCE_HOLD_S:
                 return
             if self._att_n and 0.0 < self._att_vt - float(vehicle_time_s) < REORDER_WINDOW_S:
-                self.out_of_order += 1
+                self.counters.out_of_order += 1
                 return
             self._quat = quat_t
             self._rates = rates_t
@@ -99,7 +111,7 @@ class StateAssembler:
     def attitude_euler(self, roll_rad, pitch_rad, yaw_rad, rates_frd_rad_s, vehicle_time_s):
         """ATTITUDE: Euler angles (3-2-1) and body rates."""
         if not all(math.isfinite(v) for v in (roll_rad, pitch_rad, yaw_rad)):
-            self.rejected += 1
+            self.counters.rx_rejected += 1
             return
         self.attitude(euler_to_quat(roll_rad, pitch_rad, yaw_rad), rates_frd_rad_s,
                       vehicle_time_s, quaternion=False)
@@ -112,7 +124,7 @@ class StateAssembler:
         if len(p) != 3 or len(v) != 3:
             raise ValueError(f"position and velocity need 3 components, got {p}, {v}")
         if not math.isfinite(sum(p) + sum(v)):
-            self.rejected += 1
+            self.counters.rx_rejected += 1
             return
         now = self._clock()
         with self._lock:
@@ -121,7 +133,7 @@ class StateAssembler:
             elif now - self._lpn_t < PREFERRED_SOURCE_HOLD_S:
                 return
             if self._pos_n and 0.0 < self._pos_vt - float(vehicle_time_s) < REORDER_WINDOW_S:
-                self.out_of_order += 1
+                self.counters.out_of_order += 1
                 return
             self._pos, self._vel = p, v
             self._pos_t, self._pos_vt = now, float(vehicle_time_s)
@@ -140,7 +152,7 @@ class StateAssembler:
             # NED without it (and numpy would warn on the way).
             n = math.sqrt(sum(c * c for c in q))
             if not (math.isfinite(n) and n > 1e-6):
-                self.rejected += 1
+                self.counters.rx_rejected += 1
                 return
             v = quat_to_rot(np.array(q) / n) @ np.asarray(vel_m_s, dtype=float)
         self.attitude(q, rates_frd_rad_s, vehicle_time_s, quaternion=False)

@@ -45,6 +45,8 @@ from typing import Callable
 
 from pymavlink import mavutil
 
+from .fastpath import frame_msg_id
+
 UDP_MAX_PACKET_LEN = 65535
 VEHICLE_QUIET_S = 1.0            # s without a datagram from the vehicle before others are parsed again
 MAX_DROPS_PER_CALL = 256         # then return, so the receive thread can look at its stop flag
@@ -56,14 +58,8 @@ PARSE_BURST = 50.0
 HEARTBEAT_PARSE_RATE_HZ = 20.0
 MAX_TRACKED_ADDRESSES = 256
 RCVBUF_BYTES = 1 << 21           # absorbs bursts (the kernel may cap it at net.core.rmem_max)
+MSG_ID_HEARTBEAT = 0
 _PARSER_IDLE_LENGTH = 8          # pymavlink's expected_length with an empty buffer (HEADER_LEN_V1 + 2)
-
-
-def _is_heartbeat(data: bytes) -> bool:
-    """The datagram's first frame is a HEARTBEAT (message id 0), MAVLink 2 or 1, from its header."""
-    if len(data) >= 10 and data[0] == 0xFD:
-        return data[7] == 0 and data[8] == 0 and data[9] == 0
-    return len(data) >= 6 and data[0] == 0xFE and data[5] == 0
 
 
 class _SockaddrUnspec(ctypes.Structure):
@@ -162,7 +158,7 @@ class DatagramFramer:
                 break
             if (self.vehicle_addr is None or now - self._vehicle_t > VEHICLE_QUIET_S) and (
                     self._admit(self._buckets, addr, now, PARSE_RATE_HZ)
-                    or (_is_heartbeat(data) and self._admit(self._hb_buckets, addr, now, HEARTBEAT_PARSE_RATE_HZ))):
+                    or (frame_msg_id(data) == MSG_ID_HEARTBEAT and self._admit(self._hb_buckets, addr, now, HEARTBEAT_PARSE_RATE_HZ))):
                 break
             if self.vehicle_addr is None:
                 self._pending[addr] = self._pending.pop(addr, 0) + 1

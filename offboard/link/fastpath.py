@@ -16,7 +16,11 @@ from __future__ import annotations
 import struct
 
 STX_V2 = 0xFD
+STX_V1 = 0xFE
 HEADER_LEN = 10
+HEADER_LEN_V1 = 6
+SIGNATURE_LEN = 13
+IFLAG_SIGNED = 0x01           # MAVLink 2 incompat flag: a signature follows the checksum
 MSG_ID_ATTITUDE_QUATERNION = 31
 MSG_ID_LOCAL_POSITION_NED = 32
 MSG_ID_SET_ATTITUDE_TARGET = 82
@@ -87,11 +91,28 @@ def _checked_payload(frame: bytes, msg_id: int) -> bytes | None:
     return frame[HEADER_LEN:HEADER_LEN + ln]
 
 
-def frame_msg_id(frame: bytes) -> int:
-    """The message id of a MAVLink 2 frame (or -1 when it is not one)."""
-    if len(frame) < HEADER_LEN or frame[0] != STX_V2:
-        return -1
-    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+def frame_msg_id(frame: bytes, at: int = 0) -> int:
+    """The message id of the MAVLink frame (2 or 1) that starts at byte ``at`` of ``frame``, from
+    its header; -1 when no frame header starts there. The one reader of a frame's id."""
+    n = len(frame) - at
+    if n >= HEADER_LEN and frame[at] == STX_V2:
+        return frame[at + 7] | (frame[at + 8] << 8) | (frame[at + 9] << 16)
+    if n >= HEADER_LEN_V1 and frame[at] == STX_V1:
+        return frame[at + 5]
+    return -1
+
+
+def frame_ids(buf: bytes) -> list[int]:
+    """The message ids of the MAVLink frames (2 and 1) back to back in ``buf``, up to the first
+    byte that does not start one."""
+    ids, i = [], 0
+    while (msg_id := frame_msg_id(buf, i)) >= 0:
+        ids.append(msg_id)
+        if buf[i] == STX_V2:
+            i += HEADER_LEN + 2 + buf[i + 1] + (SIGNATURE_LEN if buf[i + 2] & IFLAG_SIGNED else 0)
+        else:
+            i += HEADER_LEN_V1 + 2 + buf[i + 1]
+    return ids
 
 
 def frame_source(frame: bytes) -> tuple[int, int]:

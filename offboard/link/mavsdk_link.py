@@ -19,37 +19,22 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
-from ..state import AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint
 from ..frames import quat_to_euler
-from . import CommandResult, LinkCounters, LinkError, NoHeartbeatError, StreamResult, VehicleStatus
-from .assembler import StateAssembler, StateSample
+from ..state import AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint
+from .commander import BACKOFF_S
+from .core import LinkCore
 from .encode import SETPOINT_MSG_IDS, NotFiniteSetpoint, encode_setpoint
-from .px4 import (CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND, CMD_SET_MESSAGE_INTERVAL,
-                  FORCE_ARM_MAGIC, MAIN_OFFBOARD, MAV_COMP_ID_ONBOARD_COMPUTER, Px4Mode)
-from .transport import Commander, Transport
-from .vehicle_events import VehicleEvents
+from .fastpath import frame_ids
+from .interface import CommandResult, LinkError, NoHeartbeatError, VehicleStatus
+from .px4 import (ACK_TEMPORARILY_REJECTED, CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND,
+                  HOLD, LAND, MAV_COMP_ID_ONBOARD_COMPUTER, OFFBOARD, Px4Mode)
 
 # MAVSDK result names -> the MAV_RESULT they stand for (None: no answer). MAVSDK folds a
 # temporary rejection into "denied"/"busy", so both count as temporary and are retried.
 _TEMPORARY = {"BUSY", "COMMAND_DENIED", "COMMAND_DENIED_LANDED_STATE_UNKNOWN"}
 _NO_ANSWER = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
-
-
-def _frame_ids(buf: bytes) -> list[int]:
-    """Message ids of the MAVLink frames in ``buf`` (v1 and v2)."""
-    ids, i = [], 0
-    while i < len(buf):
-        magic = buf[i]
-        if magic == 0xFD and i + 10 <= len(buf):
-            ids.append(buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16))
-            i += 12 + buf[i + 1] + (13 if buf[i + 2] & 1 else 0)
-        elif magic == 0xFE and i + 6 <= len(buf):
-            ids.append(buf[i + 5])
-            i += 8 + buf[i + 1]
-        else:
-            break
-    return ids
 
 
 def _result_code(err: Exception | None) -> int | None:
@@ -59,7 +44,7 @@ def _result_code(err: Exception | None) -> int | None:
     if name in _NO_ANSWER:
         return None
     if name in _TEMPORARY:
-        return 1
+        return ACK_TEMPORARILY_REJECTED
     return 2
 
 
@@ -94,7 +79,7 @@ def _quiet_mavsdk_logs() -> None:
     log_subscribe(on_log)
 
 
-class MavsdkLink:
+class MavsdkLink(LinkCore):
     name = "mavsdk"
 
     def __init__(self, url: str, on_frame=None, source_system: int = 1, **transport_kwargs):
@@ -102,13 +87,10 @@ class MavsdkLink:
             import mavsdk  # noqa: F401
         except ImportError as e:  # pragma: no cover - mavsdk is a dependency
             raise LinkError(f"--link mavsdk needs the 'mavsdk' package (pip install mavsdk): {e}") from None
-        self.transport = Transport(url, on_frame=on_frame, source_system=source_system, **transport_kwargs)
+        super().__init__(url, on_frame=on_frame, source_system=source_system, **transport_kwargs)
         # MAVSDK sends its own HEARTBEAT (as a companion computer, component 191).
         self.transport.heartbeat_enabled = False
         self.source_system = source_system
-        self.assembler = StateAssembler()
-        self.commander = Commander(self.transport)
-        self.events = VehicleEvents(self.transport, self.commander)   # EVENT messages in words
         self.transport.handlers.append(self._on_message)
         self._mavsdk = None
         self._system = None
@@ -118,12 +100,6 @@ class MavsdkLink:
         self._lpn_time_s = 0.0
         self._att_time_s = 0.0
         self._closed = False
-
-    @property
-    def counters(self) -> LinkCounters:
-        c = self.transport.counters
-        c.rx_rejected = max(c.rx_rejected, self.assembler.rejected)
-        return c
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -158,10 +134,6 @@ class MavsdkLink:
         self.telemetry.subscribe_position_velocity_ned(self._on_position)
         return st
 
-    def autopilot_version(self, timeout_s: float):
-        """The vehicle's AUTOPILOT_VERSION (MAVSDK asks for it itself; asked here too)."""
-        return self.commander.autopilot_version(timeout_s)
-
     def close(self) -> None:
         if self._closed:
             return
@@ -180,9 +152,6 @@ class MavsdkLink:
                 self._system.destroy()
             self._mavsdk.destroy()
 
-    def status(self) -> VehicleStatus | None:
-        return self.transport.status()
-
     # --- bytes in and out ------------------------------------------------------------------
 
     def _on_message(self, msg) -> None:
@@ -197,7 +166,7 @@ class MavsdkLink:
         """Bytes MAVSDK wants on the wire: setpoints only against a token from send_setpoint."""
         if self._closed:
             return
-        ids = _frame_ids(data)
+        ids = frame_ids(data)
         if any(i in SETPOINT_MSG_IDS for i in ids):
             with self._gate:
                 if self._tokens <= 0:
@@ -220,26 +189,6 @@ class MavsdkLink:
         p, v = pv.position, pv.velocity
         self.assembler.position((p.north_m, p.east_m, p.down_m), (v.north_m_s, v.east_m_s, v.down_m_s),
                                 self._lpn_time_s or self._att_time_s)
-
-    def latest(self) -> StateSample | None:
-        return self.assembler.latest()
-
-    def wait_fresh(self, mark, timeout_s: float) -> StateSample | None:
-        return self.assembler.wait_fresh(mark, timeout_s)
-
-    def request_streams(self, rate_hz: float) -> list[StreamResult]:
-        """SET_MESSAGE_INTERVAL sent and acknowledged by this link itself: MAVSDK 4.1's
-        ``telemetry.set_rate_attitude_quaternion`` returned success here without sending anything
-        (seen in the tlog), so the rate we fly at is not left to it. MAVSDK's telemetry plugin
-        still decodes the streams."""
-        from .pymavlink_link import STREAMS
-        out = []
-        for name, msg_id, fixed in STREAMS:
-            hz = fixed or rate_hz
-            r = self.commander.command_long(CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz),
-                                            what=f"SET_MESSAGE_INTERVAL {name} {hz:g} Hz")
-            out.append(StreamResult(name, hz, r))
-        return out
 
     # --- setpoints ---------------------------------------------------------------------------
 
@@ -269,9 +218,10 @@ class MavsdkLink:
             raise NotFiniteSetpoint(f"not a setpoint: {sp!r}")
         with self._gate:
             self._tokens = 1        # one frame may leave for this call; never a backlog
+        from mavsdk import MavsdkError
         try:
             call(arg)
-        except Exception as e:  # OffboardError: MAVSDK lost the system
+        except MavsdkError as e:  # OffboardError: MAVSDK lost the system
             raise LinkError(f"MAVSDK refused the setpoint: {getattr(e, 'result', e)}") from None
         tr.counters.setpoints_sent += 1
 
@@ -281,46 +231,57 @@ class MavsdkLink:
 
     # --- commands ----------------------------------------------------------------------------
 
-    def _call(self, command: int, what: str, fn, *args) -> CommandResult:
-        self.transport.counters.commands_sent += 1
-        try:
-            fn(*args)
-            err = None
-        except Exception as e:  # MAVSDK raises one error class per plugin
-            err = e
-        res = CommandResult(command, _result_code(err), 1, what)
+    def _call(self, command: int, what: str, fn, retries: int = 1) -> CommandResult:
+        """``fn()`` (a MAVSDK plugin call that waits for its own ACK), tried again on silence or a
+        temporary rejection, up to ``retries`` attempts (as :meth:`Commander.command_long`)."""
+        from mavsdk import MavsdkError
+
+        res = CommandResult(command, None, 0, what)
+        for attempt in range(1, max(1, retries) + 1):
+            self.transport.counters.commands_sent += 1
+            try:
+                fn()
+                err = None
+            except MavsdkError as e:  # MAVSDK raises one error class per plugin
+                err = e
+            res = CommandResult(command, _result_code(err), attempt, what)
+            if res.result is not None and res.result != ACK_TEMPORARILY_REJECTED:
+                break
+            if res.result == ACK_TEMPORARILY_REJECTED and attempt < retries:
+                time.sleep(BACKOFF_S)
         if err is not None and res.result is not None and not res.ok:
-            return CommandResult(command, res.result, 1, f"{what} (MAVSDK: {getattr(err, 'result', err)})")
+            return CommandResult(command, res.result, res.attempts, f"{what} (MAVSDK: {getattr(err, 'result', err)})")
         return res
 
     def set_mode(self, mode: Px4Mode, retries: int = 3) -> CommandResult:
-        if mode.main == MAIN_OFFBOARD:
-            return self._call(CMD_DO_SET_MODE, "offboard.start()", self.offboard.start)
-        if mode.sub == 3:
-            return self.hold()
-        if mode.sub == 6:
-            return self.land()
-        return self.commander.command_long(CMD_DO_SET_MODE, (1, mode.main, mode.sub), f"set mode {mode.name}")
+        if mode == OFFBOARD:
+            return self._call(CMD_DO_SET_MODE, "offboard.start()", self.offboard.start, retries)
+        if mode == HOLD:
+            return self.hold(retries)
+        if mode == LAND:
+            return self.land(retries)
+        return super().set_mode(mode, retries)
 
     def arm(self, arm: bool, force: bool = False, retries: int = 3) -> CommandResult:
         if force:
-            return self.commander.command_long(CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0, FORCE_ARM_MAGIC),
-                                               "force " + ("arm" if arm else "disarm"), retries)
+            return super().arm(arm, force, retries)
         if arm:
-            return self._call(CMD_COMPONENT_ARM_DISARM, "action.arm()", self.action.arm)
-        return self._call(CMD_COMPONENT_ARM_DISARM, "action.disarm()", self.action.disarm)
+            return self._call(CMD_COMPONENT_ARM_DISARM, "action.arm()", self.action.arm, retries)
+        return self._call(CMD_COMPONENT_ARM_DISARM, "action.disarm()", self.action.disarm, retries)
 
     def land(self, retries: int = 2) -> CommandResult:
         self.stop_setpoints()
-        return self._call(CMD_NAV_LAND, "action.land()", self.action.land)
+        return self._call(CMD_NAV_LAND, "action.land()", self.action.land, retries)
 
     def hold(self, retries: int = 2) -> CommandResult:
         """offboard.stop(): MAVSDK switches to Hold and ends its own setpoint stream."""
+        from mavsdk import MavsdkError
+
         self.stop_setpoints()
         try:
             active = self.offboard.is_active()
-        except Exception:
+        except MavsdkError:
             active = False
         if active:
-            return self._call(CMD_DO_SET_MODE, "offboard.stop() (hold)", self.offboard.stop)
-        return self._call(CMD_DO_SET_MODE, "action.hold()", self.action.hold)
+            return self._call(CMD_DO_SET_MODE, "offboard.stop() (hold)", self.offboard.stop, retries)
+        return self._call(CMD_DO_SET_MODE, "action.hold()", self.action.hold, retries)

@@ -10,60 +10,27 @@ from __future__ import annotations
 import math
 import time
 
-from pymavlink.dialects.v20 import common as mavlink
-
 from ..loop import ArrivalClock, spin_yield
 from ..state import Setpoint
-from . import CommandResult, LinkCounters, StreamResult, VehicleStatus
-from .assembler import StateAssembler, StateSample
+from .assembler import StateSample
+from .core import LinkCore
 from .encode import encode_setpoint, setpoint_frame
-from .px4 import (CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND,
-                  CMD_SET_MESSAGE_INTERVAL, FORCE_ARM_MAGIC, HOLD, LAND, SET_MODE_FINAL_ACK_S,
-                  MODE_FLAG_CUSTOM_MODE_ENABLED, Px4Mode)
-from .transport import ACK_TIMEOUT_S, Commander, Transport
-from .vehicle_events import VehicleEvents
-
-STREAMS = (("ATTITUDE_QUATERNION", mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, None),
-           ("LOCAL_POSITION_NED", mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, None),
-           ("EXTENDED_SYS_STATE", mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0))
 
 
-class PymavlinkLink:
+class PymavlinkLink(LinkCore):
     name = "pymavlink"
 
     def __init__(self, url: str, on_frame=None, busy_poll_s: float = 0.0, **transport_kwargs):
-        self.transport = Transport(url, on_frame=on_frame, **transport_kwargs)
+        super().__init__(url, on_frame=on_frame, **transport_kwargs)
         # Busy polling (see wait_fresh): poll the socket without sleeping from this long (s)
         # before each state is due; 0 sleeps in select until a datagram comes.
         if not (busy_poll_s >= 0.0 and math.isfinite(busy_poll_s)):
             raise ValueError(f"busy_poll_s must be finite and >= 0, got {busy_poll_s}")
         self.busy_poll_s = float(busy_poll_s)
         self.arrivals = ArrivalClock()
-        self.assembler = StateAssembler()
-        self.commander = Commander(self.transport)
-        self.events = VehicleEvents(self.transport, self.commander)   # EVENT messages in words
         self.transport.handlers.append(self._on_message)
         # The two state messages skip pymavlink's generic parser (offboard.link.fastpath).
         self.transport.set_fast_handlers({31: self._on_attitude_quaternion, 32: self._on_local_position})
-
-    @property
-    def counters(self) -> LinkCounters:
-        c = self.transport.counters
-        c.rx_rejected = max(c.rx_rejected, self.assembler.rejected)
-        c.out_of_order = self.assembler.out_of_order
-        return c
-
-    # --- lifecycle -------------------------------------------------------------------------
-
-    def connect(self, timeout_s: float) -> VehicleStatus:
-        self.transport.open()
-        return self.transport.wait_heartbeat(timeout_s)
-
-    def close(self) -> None:
-        self.transport.close()
-
-    def status(self) -> VehicleStatus | None:
-        return self.transport.status()
 
     # --- receiving -----------------------------------------------------------------------
 
@@ -92,9 +59,6 @@ class PymavlinkLink:
     def _on_local_position(self, decoded) -> None:
         t_ms, p, v = decoded
         self.assembler.position(p, v, t_ms / 1000.0)
-
-    def latest(self) -> StateSample | None:
-        return self.assembler.latest()
 
     def wait_fresh(self, mark, timeout_s: float) -> StateSample | None:
         tr, a = self.transport, self.assembler
@@ -133,43 +97,3 @@ class PymavlinkLink:
         else:
             tr.send_built(setpoint_frame, sp, ts, tc, time_boot_ms)
         tr.counters.setpoints_sent += 1
-
-    def stop_setpoints(self) -> None:
-        """Nothing to stop: this backend sends a setpoint only when asked to."""
-
-    def command_long(self, command: int, params: tuple[float, ...], what: str = "",
-                     retries: int = 3, timeout_s: float = ACK_TIMEOUT_S, final_ack_s: float = 0.0) -> CommandResult:
-        return self.commander.command_long(command, params, what, retries, timeout_s, final_ack_s)
-
-    def autopilot_version(self, timeout_s: float):
-        return self.commander.autopilot_version(timeout_s)
-
-    def request_streams(self, rate_hz: float) -> list[StreamResult]:
-        out = []
-        for name, msg_id, fixed in STREAMS:
-            hz = fixed or rate_hz
-            r = self.command_long(CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz),
-                                  what=f"SET_MESSAGE_INTERVAL {name} {hz:g} Hz")
-            out.append(StreamResult(name, hz, r))
-        return out
-
-    def set_mode(self, mode: Px4Mode, retries: int = 3) -> CommandResult:
-        return self.command_long(CMD_DO_SET_MODE, (MODE_FLAG_CUSTOM_MODE_ENABLED, mode.main, mode.sub),
-                                 what=f"set mode {mode.name}", retries=retries, final_ack_s=SET_MODE_FINAL_ACK_S)
-
-    def arm(self, arm: bool, force: bool = False, retries: int = 3) -> CommandResult:
-        return self.command_long(CMD_COMPONENT_ARM_DISARM,
-                                 (1.0 if arm else 0.0, FORCE_ARM_MAGIC if force else 0.0),
-                                 what=("force " if force else "") + ("arm" if arm else "disarm"),
-                                 retries=retries)
-
-    def land(self, retries: int = 2) -> CommandResult:
-        r = self.set_mode(LAND, retries=retries)
-        if r.ok or r.result is None:
-            return r
-        # Some stacks take NAV_LAND but not a mode change to AUTO.LAND.
-        return self.command_long(CMD_NAV_LAND, (0, 0, 0, math.nan, math.nan, math.nan, math.nan),
-                                 what="land (NAV_LAND)", retries=retries)
-
-    def hold(self, retries: int = 2) -> CommandResult:
-        return self.set_mode(HOLD, retries=retries)
