@@ -73,8 +73,8 @@ def test_a_fast_path_bug_is_said_and_not_counted_as_garbage():
     def broken_decoder(frame):
         raise TypeError("a decoder bug")
 
-    decoder, key, handler = tr._fast[fastpath.MSG_ID_LOCAL_POSITION_NED]
-    tr._fast[fastpath.MSG_ID_LOCAL_POSITION_NED] = (broken_decoder, key, handler)
+    decoder, key, handler = tr.receiver._fast[fastpath.MSG_ID_LOCAL_POSITION_NED]
+    tr.receiver._fast[fastpath.MSG_ID_LOCAL_POSITION_NED] = (broken_decoder, key, handler)
     try:
         bad_before = tr.counters.rx_bad
         vehicle.state()
@@ -88,6 +88,48 @@ def test_a_fast_path_bug_is_said_and_not_counted_as_garbage():
     finally:
         link.close()
         vehicle.close()
+
+
+def test_an_exception_while_dispatching_is_said_and_the_receive_thread_goes_on():
+    """What runs for a frame outside the handlers (the tlog sink, tracking, admission, EVENT
+    handlers) raising once must not end the receive thread (it carries the ACKs a failsafe
+    landing needs): counted and said as a bug, and the next frames are taken as before."""
+    notices: list[str] = []
+    link, vehicle = _linked(notices)
+    tr = link.transport
+    failures = []
+
+    def broken_sink(raw, _t_wall):
+        if raw[0] == 0xFD and raw[6] == 1 and raw[7] == 0 and not failures:   # the vehicle's HEARTBEAT, once
+            failures.append(raw)
+            raise ValueError("a tlog writer bug")
+
+    tr.log.on_frame = broken_sink
+    try:
+        vehicle.heartbeat()
+        assert until(lambda: tr.counters.internal_errors >= 1, 10.0), tr.counters
+        assert any("dispatching HEARTBEAT" in n and "ValueError: a tlog writer bug" in n for n in notices), notices
+        n_hb = tr.counters.by_type.get("rx.HEARTBEAT", 0)
+        vehicle.heartbeat()
+        assert until(lambda: tr.counters.by_type.get("rx.HEARTBEAT", 0) > n_hb, 10.0)
+        assert tr.counters.internal_errors == 1
+    finally:
+        link.close()
+        vehicle.close()
+
+
+def test_a_nan_or_infinite_state_is_dropped_without_a_numpy_warning():
+    a = StateAssembler()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        a.attitude((math.nan, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0)
+        a.attitude((1e200, 1e200, 0.0, 0.0), (0.0, 0.0, 0.0), 1.1)
+        a.attitude((0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.2)
+        a.attitude((1.0, 0.0, 0.0, 0.0), (math.inf, 0.0, 0.0), 1.3)
+        a.attitude_euler(math.nan, 0.0, 0.0, (0.0, 0.0, 0.0), 1.4)
+        a.position((math.nan, 0.0, 0.0), (0.0, 0.0, 0.0), 1.5)
+        a.position((0.0, 0.0, 0.0), (0.0, -math.inf, 0.0), 1.6)
+    assert a.rejected == 7 and a.latest() is None
 
 
 def test_odometry_with_a_broken_quaternion_is_dropped_whole_without_a_warning():

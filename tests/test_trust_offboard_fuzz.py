@@ -83,9 +83,9 @@ class Harness:
         # A truncated frame in the parser's buffer may swallow one marker: send until seen.
         for _ in range(100):
             self.vehicle.send(msg)
-            if until(lambda: tr._last_text == text, 0.05, every_s=0.001):
+            if until(lambda: tr.vehicle._last_text == text, 0.05, every_s=0.001):
                 return
-        raise AssertionError(f"the link never saw {text!r} (last: {tr._last_text!r})")
+        raise AssertionError(f"the link never saw {text!r} (last: {tr.vehicle._last_text!r})")
 
     def check(self) -> None:
         tr, link = self.link.transport, self.link

@@ -89,7 +89,7 @@ class MavsdkLink(LinkCore):
             raise LinkError(f"--link mavsdk needs the 'mavsdk' package (pip install mavsdk): {e}") from None
         super().__init__(url, on_frame=on_frame, source_system=source_system, **transport_kwargs)
         # MAVSDK sends its own HEARTBEAT (as a companion computer, component 191).
-        self.transport.heartbeat_enabled = False
+        self.transport.heartbeat.enabled = False
         self.source_system = source_system
         self.transport.handlers.append(self._on_message)
         self._mavsdk = None

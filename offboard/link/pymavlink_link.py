@@ -91,7 +91,8 @@ class PymavlinkLink(LinkCore):
 
     def send_setpoint(self, sp: Setpoint, time_boot_ms: int) -> None:
         tr = self.transport
-        ts, tc = tr.target_system or 1, tr.target_component or 1
+        v = tr.vehicle
+        ts, tc = v.target_system or 1, v.target_component or 1
         if tr.signing:
             tr.send(encode_setpoint(sp, ts, tc, time_boot_ms))
         else:
