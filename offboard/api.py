@@ -67,7 +67,8 @@ def fly(vehicle_file: str | Path, connection: str = "udpin:0.0.0.0:14540", *,
         mode: str | None = None, trajectory: str | None = None,
         waypoints: Sequence[Sequence[float]] | None = None, rate_hz: float | None = None,
         link: str = "pymavlink", sync: str = "timer", log_dir: str | Path | None = None,
-        signing_key: bytes | None = None, target_system: int | None = None, baud: int = 57600,
+        signing_key: bytes | None = None, target_system: int | None = None,
+        vehicle_address: str | None = None, baud: int = 57600,
         busy_poll_us: float | None = None, feedforward: bool = True, reconnect: int = 0,
         reconnect_wait_s: float = 60.0, echo: Callable[[str], None] | None = None,
         handle_signals: bool = False):
@@ -89,7 +90,8 @@ def fly(vehicle_file: str | Path, connection: str = "udpin:0.0.0.0:14540", *,
     point, up positive; instead of ``trajectory``), ``rate_hz`` (1..1000), ``link`` (``pymavlink``
     or ``mavsdk``), ``sync`` (``timer``, or ``state`` against a lockstep or faster-than-real-time
     simulator), ``log_dir`` (default ``logs/flight-YYYYmmdd-HHMMSS``), ``signing_key`` (32 bytes),
-    ``target_system``, ``baud`` (a serial link's rate without one in the string), ``busy_poll_us``,
+    ``target_system``, ``vehicle_address`` (``"HOST:PORT"``: only that UDP sender is taken for the
+    vehicle), ``baud`` (a serial link's rate without one in the string), ``busy_poll_us``,
     ``feedforward``, ``reconnect`` and ``reconnect_wait_s``, ``echo`` (called with each progress
     line; default: printed to stderr). With ``handle_signals`` (only from the main thread)
     Ctrl-C and SIGTERM land and disarm, as in ``offboard run``.
@@ -112,6 +114,12 @@ def fly(vehicle_file: str | Path, connection: str = "udpin:0.0.0.0:14540", *,
     link_kwargs: dict = {"baud": baud}
     if target_system is not None:
         link_kwargs["target_system"] = int(target_system)
+    if vehicle_address is not None:
+        from .argtypes import vehicle_address as host_port
+        try:
+            link_kwargs["vehicle_address"] = host_port(vehicle_address)
+        except argparse.ArgumentTypeError as e:
+            raise ConfigError("vehicle_address", "", str(e)) from None
     if signing_key is not None:
         link_kwargs["signing_key"] = bytes(signing_key)
     result = run_fly(setup, connection, link, log_dir, sync == "state", link_kwargs, echo=echo,

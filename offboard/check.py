@@ -180,7 +180,8 @@ class _Collector:
 
 
 def inspect_vehicle(connection: str, listen_s: float = 3.0, timeout_s: float = 15.0, baud: int = 57600,
-                    target_system: int | None = None, signing_key: bytes | None = None) -> VehicleReport:
+                    target_system: int | None = None, signing_key: bytes | None = None,
+                    vehicle_address: tuple[str, int] | None = None) -> VehicleReport:
     """Listen to the vehicle at ``connection`` for ``listen_s`` seconds (after its first HEARTBEAT,
     waited for up to ``timeout_s``), ask for AUTOPILOT_VERSION and the :data:`PARAMS`, and say
     what it is and whether it is ready. Sends our HEARTBEAT, one REQUEST_MESSAGE and parameter
@@ -188,7 +189,8 @@ def inspect_vehicle(connection: str, listen_s: float = 3.0, timeout_s: float = 1
     :class:`offboard.link.NoHeartbeatError` when no vehicle answers."""
     from .link.commander import Commander
     from .link.transport import Transport
-    tr = Transport(connection, baud=baud, target_system=target_system, signing_key=signing_key)
+    tr = Transport(connection, baud=baud, target_system=target_system, signing_key=signing_key,
+                   vehicle_address=vehicle_address)
     col = _Collector(tr)
     tr.handlers.append(col)
     commander = Commander(tr)

@@ -288,11 +288,17 @@ def test_a_busy_poll_reads_only_what_waits():
     try:
         tr = link.transport
         tr.open()
-        # What it takes to be taken for the vehicle (offboard.link.trust.PeerAdmission).
-        for ms in range(1, ADMIT_HEARTBEATS + 1):
+        # What it takes to be taken for the vehicle (offboard.link.trust.PeerAdmission): HEARTBEATs
+        # and state over ADMIT_WINDOW_S.
+        sent = []
+
+        def heartbeat_and_state():
+            sent.append(1)
             veh.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(mav), to)
-            send_state(ms)
-        tr.wait_heartbeat(5.0)
+            send_state(min(len(sent), 50))
+
+        assert until(lambda: tr.status() is not None, 20.0, every_s=0.1, poke=heartbeat_and_state)
+        assert len(sent) >= ADMIT_HEARTBEATS
         assert tr.can_pump
         # Only the pumping thread reads, as while the receive thread stands aside (PUMP_HOLD_S).
         tr._stop.set()

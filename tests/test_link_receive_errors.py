@@ -28,10 +28,17 @@ def _linked(notices: list[str]):
     link = PymavlinkLink(f"udpin:127.0.0.1:{port}", on_notice=notices.append)
     vehicle = TinyVehicle(port)
     link.transport.open()
-    for _ in range(ADMIT_HEARTBEATS):      # what it takes to be taken for the vehicle
+    sent = []
+
+    def heartbeat_and_state():              # what it takes to be taken for the vehicle, over ADMIT_WINDOW_S
+        sent.append(1)
         vehicle.heartbeat()
         vehicle.state()
-    assert until(lambda: link.status() is not None, 10.0)
+
+    assert until(lambda: link.status() is not None, 20.0, every_s=0.1, poke=heartbeat_and_state)
+    assert len(sent) >= ADMIT_HEARTBEATS
+    # Every HEARTBEAT sent is through (none left in the socket for the tests' own handlers).
+    assert until(lambda: link.transport.counters.by_type.get("rx.HEARTBEAT", 0) >= len(sent), 10.0)
     return link, vehicle
 
 

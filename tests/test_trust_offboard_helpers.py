@@ -67,13 +67,16 @@ class TrustSim(Sim):
 
 def fly(config: Path, port: int, log_dir: Path, mode: str = "rates", trajectory: str = "hover",
         sync_state: bool = True, signing_key: bytes | None = None, reconnect: int = 0,
-        reconnect_wait_s: float = 30.0, lines: list | None = None):
+        reconnect_wait_s: float = 30.0, lines: list | None = None,
+        vehicle_address: tuple[str, int] | None = None):
     """One flight in this process, offboard.cli.run's code path (no signal handlers)."""
     from offboard.cli.run import fly as run_fly, setup_flight
     args = argparse.Namespace(config=str(config), mode=mode, trajectory=trajectory, rate_hz=None,
                               no_feedforward=False)
     setup = setup_flight(args)
     kw = {"signing_key": signing_key} if signing_key is not None else {}
+    if vehicle_address is not None:
+        kw["vehicle_address"] = vehicle_address
     sink = lines.append if lines is not None else (lambda s: None)
     return run_fly(setup, f"udpin:127.0.0.1:{port}", "pymavlink", log_dir, sync_state, link_kwargs=kw,
                    install_signals=False, echo=sink, reconnect=reconnect, reconnect_wait_s=reconnect_wait_s)

@@ -28,12 +28,14 @@ exit status: 0 ready for offboard, 1 not ready (the problems are listed), 2 bad 
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from .run import add_vehicle_address_argument
     p = sub.add_parser("check", help="describe a vehicle and whether it is ready for offboard (commands nothing)",
                        description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--connect", default="udpin:0.0.0.0:14540",
                    help="pymavlink connection string, as offboard run (default udpin:0.0.0.0:14540)")
     p.add_argument("--baud", type=int, default=57600, help="serial baud rate when the string gives none")
     p.add_argument("--target-system", type=int, help="vehicle system id (default: the first vehicle heard)")
+    add_vehicle_address_argument(p)
     p.add_argument("--listen-s", type=float, default=3.0, metavar="S",
                    help="how long to measure the streams (default 3 s)")
     p.add_argument("--timeout-s", type=float, default=15.0, metavar="S",
@@ -50,7 +52,7 @@ def main(args: argparse.Namespace) -> int:
     from ..link import NoHeartbeatError
     from ..signing import SigningKeyError
     from .run import check_connect, signing_key_from_args
-    check_connect(args.connect, args.baud)
+    check_connect(args.connect, args.baud, args.vehicle_address)
     if not args.listen_s > 0 or not args.timeout_s > 0:
         raise ConfigError("--listen-s", "", "--listen-s and --timeout-s must be > 0")
     try:
@@ -60,7 +62,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     print(f"offboard check: listening on {args.connect} for {args.listen_s:g} s ...", file=sys.stderr, flush=True)
     try:
-        report = inspect_vehicle(args.connect, args.listen_s, args.timeout_s, args.baud, args.target_system, key)
+        report = inspect_vehicle(args.connect, args.listen_s, args.timeout_s, args.baud, args.target_system, key,
+                                 vehicle_address=args.vehicle_address)
     except NoHeartbeatError as e:
         print(f"offboard check: {e}", file=sys.stderr)
         return 3

@@ -42,6 +42,9 @@ trust (see docs/flight.md "Trust"):
                        key's fingerprint is ever printed or logged.
   Signed or not, only the vehicle (the first vehicle HEARTBEAT's system and component, or
   --target-system) is listened to; frames from anyone else are ignored and counted (wrong_peer).
+  Over UDP an address is taken for the vehicle once it sent HEARTBEATs and only finite, coherent
+  state; when two addresses claim one system id both are named and neither is taken:
+  --vehicle-address HOST:PORT names the vehicle's (or sign the link).
   Refused frames are counted by kind ("refused" in --json and result.json) and logged (events.csv,
   kind "trust") at most once a second.
 
@@ -94,6 +97,14 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                         "stack's safety check. Off by default: offboard only asks, and exits 4 if refused")
 
 
+def add_vehicle_address_argument(p: argparse.ArgumentParser) -> None:
+    """--vehicle-address (`run` and `check`)."""
+    from ..argtypes import vehicle_address
+    p.add_argument("--vehicle-address", type=vehicle_address, metavar="HOST:PORT",
+                   help="take only the UDP sender at HOST:PORT for the vehicle (when several addresses "
+                   "claim its system id; default: the one address that sends consistent HEARTBEATs and state)")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("run", help="fly a vehicle over MAVLink (take-off, trajectory, landing)",
                               description=DESCRIPTION, epilog=EPILOG,
@@ -104,6 +115,7 @@ def register(subparsers) -> None:
                    "or a serial device (default udpin:0.0.0.0:14540, where PX4 SITL sends)")
     p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
     p.add_argument("--target-system", type=int, help="vehicle system id (default: the first vehicle heard)")
+    add_vehicle_address_argument(p)
     logs = p.add_mutually_exclusive_group()
     logs.add_argument("--log-dir", help="log directory (default logs/flight-YYYYmmdd-HHMMSS)")
     logs.add_argument("--log-root", metavar="DIR",
@@ -221,13 +233,16 @@ def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str =
                           f"{trajectory}: {why}; nothing was armed")
 
 
-def check_connect(connect: str, baud: int = 57600) -> None:
-    """A connection string that names a link (a missing serial device too): ConfigError, exit 2."""
+def check_connect(connect: str, baud: int = 57600, vehicle_address: tuple[str, int] | None = None) -> None:
+    """A connection string that names a link (a missing serial device too), and a vehicle address
+    only with a UDP one: ConfigError, exit 2."""
     from ..connection import ConnectionStringError, parse_connection
     try:
-        parse_connection(connect, baud)
+        conn = parse_connection(connect, baud)
     except ConnectionStringError as e:
         raise ConfigError("--connect", "", str(e)) from None
+    if vehicle_address is not None and conn.scheme not in ("udpin", "udpout", "udp"):
+        raise ConfigError("--vehicle-address", "", f"names a UDP sender; --connect {connect!r} is not UDP")
 
 
 def default_log_dir(root: str | Path = "logs") -> Path:
@@ -244,7 +259,8 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
         link_kwargs: dict | None = None, echo=None, install_signals: bool = True,
         reconnect: int = 0, reconnect_wait_s: float = 60.0):
     """Open the log and the link, fly (again after a broken link, up to ``reconnect`` times),
-    close both; returns the FlightResult. ``link_kwargs`` may hold ``signing_key`` (bytes)."""
+    close both; returns the FlightResult. ``link_kwargs`` may hold ``signing_key`` (bytes) and
+    ``vehicle_address`` ((host, port))."""
     from ..flight import ExitReason, Flight, Interrupt
     from ..link import open_link
     from ..logs import FlightLog, write_atomic
@@ -252,7 +268,7 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
     from ..signing import key_fingerprint
 
     link_kwargs = dict(link_kwargs or {})
-    check_connect(connect, link_kwargs.get("baud", 57600))
+    check_connect(connect, link_kwargs.get("baud", 57600), link_kwargs.get("vehicle_address"))
     key = link_kwargs.get("signing_key")
     say_echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
     say_echo(f"offboard: {setup.gains}")
@@ -342,6 +358,8 @@ def main(args) -> int:
     link_kwargs = {"baud": args.baud}
     if args.target_system is not None:
         link_kwargs["target_system"] = args.target_system
+    if args.vehicle_address is not None:
+        link_kwargs["vehicle_address"] = args.vehicle_address
     if key is not None:
         link_kwargs["signing_key"] = key
         print(f"offboard: signing on, key fingerprint {key_fingerprint(key)}", file=sys.stderr)

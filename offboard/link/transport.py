@@ -36,8 +36,11 @@ class Transport:
                  source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
                  target_system: int | None = None, target_component: int | None = None,
                  baud: int = 57600, signing_key: bytes | None = None, signing_link_id: int = 0,
-                 on_notice: Callable[[str], None] | None = None):
+                 on_notice: Callable[[str], None] | None = None,
+                 vehicle_address: tuple[str, int] | None = None):
         self.url = normalize_url(url)
+        # The vehicle's UDP (host, port) when the user named it: no other address is taken.
+        self.vehicle_address = tuple(vehicle_address) if vehicle_address is not None else None
         self.source_system = source_system
         self.source_component = source_component
         self.baud = baud
@@ -109,8 +112,13 @@ class Transport:
         rx = self.receiver
         if DatagramFramer.applies_to(self._conn):
             self._framer = DatagramFramer(self._conn, rx.on_truncated, rx.on_foreign, self.counters)
-            if not self._signed:
-                self.vehicle.admission = PeerAdmission(self._on_notice, self.vehicle.target_system)
+            if not self._signed or self.vehicle_address is not None:
+                self.vehicle.admission = PeerAdmission(self._on_notice, self.vehicle.target_system,
+                                                       vehicle_address=self.vehicle_address)
+        elif self.vehicle_address is not None:
+            self._conn.close()
+            raise LinkError(f"a vehicle address ({self.vehicle_address[0]}:{self.vehicle_address[1]}) "
+                            f"names a UDP sender, and {self.url!r} is not a UDP connection")
         rx.attach(self._conn, self._framer, self._signed)
         for target, name in ((rx.run, "mavlink-rx"), (self.heartbeat.run, "mavlink-hb")):
             t = threading.Thread(target=target, args=(self._stop,), name=name, daemon=True)

@@ -84,6 +84,10 @@ ADMIT_HEARTBEATS = 2       # vehicle HEARTBEATs from one address before it is ta
 MAX_CANDIDATES = 64        # addresses remembered (the newest; a flood from many ports cannot grow it)
 UNIT_QUATERNION_TOL = 0.1  # |q| within 1 +- this for an ATTITUDE_QUATERNION to be coherent
 CLAIM_HOLD_S = 2.5         # s an address still claims its system after its last frame (HEARTBEAT 1 Hz)
+# s an address is listened to, from its first HEARTBEAT, before it may be taken: longer than the
+# 1 Hz HEARTBEAT period, so another vehicle claiming the same system has been heard by then
+# (a sender with a fast HEARTBEAT is not taken before a real vehicle had its say).
+ADMIT_WINDOW_S = 1.2
 
 
 @dataclass
@@ -98,6 +102,7 @@ class Candidate:
     bad_states: int = 0            # NaN, infinity, a quaternion far from unit length
     last_heartbeat: Any = None
     last_t: float = 0.0            # s (monotonic) of its last HEARTBEAT or state
+    first_t: float = 0.0           # s (monotonic) of its first HEARTBEAT
 
     @property
     def consistent(self) -> bool:
@@ -139,23 +144,29 @@ def coherent_state(msg) -> bool | None:
 
 class PeerAdmission:
     """Which UDP address is the vehicle: one that sent :data:`ADMIT_HEARTBEATS` vehicle
-    HEARTBEATs and no state that is not finite and coherent (NaN, infinity, a quaternion far from
+    HEARTBEATs over at least :data:`ADMIT_WINDOW_S` and no state that is not finite and coherent (NaN, infinity, a quaternion far from
     unit length disqualify it for good), while no other address claims its system id (a
     HEARTBEAT and no bad state). Two consistent addresses claiming one system are
-    reported (``notify``, once) and neither is taken: signing decides then (a signed link takes
-    no unsigned frame, so this is not used there)."""
+    reported (``notify``, once) and neither is taken until the user names one
+    (``vehicle_address``, ``--vehicle-address HOST:PORT``: no other address is ever a candidate)
+    or signing decides (a signed link takes no unsigned frame)."""
 
     def __init__(self, notify: Callable[[str], None] | None = None, target_system: int | None = None,
-                 clock=time.monotonic):
+                 clock=time.monotonic, vehicle_address: tuple[str, int] | None = None):
         self.notify = notify
         self._clock = clock
         self.target_system = target_system
+        self.named = tuple(vehicle_address) if vehicle_address is not None else None
+        self.ignored = 0                           # frames from other addresses than the named one
         self.candidates: OrderedDict[tuple, Candidate] = OrderedDict()
         self.vehicle: tuple | None = None          # the admitted address
         self.rivals: tuple[tuple, ...] = ()
         self._said_rivals: set = set()
 
     def _candidate(self, addr, msg) -> Candidate | None:
+        if self.named is not None and tuple(addr[:2]) != self.named:
+            self.ignored += 1
+            return None
         sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
         if self.target_system is not None and sysid != self.target_system:
             return None
@@ -169,9 +180,11 @@ class PeerAdmission:
     def heartbeat(self, addr, msg) -> None:
         c = self._candidate(addr, msg)
         if c is not None:
+            c.last_t = self._clock()
+            if not c.heartbeats:
+                c.first_t = c.last_t
             c.heartbeats += 1
             c.last_heartbeat = msg
-            c.last_t = self._clock()
 
     def state(self, addr, msg, ok: bool) -> None:
         c = self.candidates.get(addr)       # state before any HEARTBEAT from there says nothing
@@ -188,8 +201,13 @@ class PeerAdmission:
         c = self.candidates.get(addr)
         if c is None or not c.consistent:
             return None
-        # A sender gone quiet (a vehicle that restarted on another port) claims nothing any more.
         now = self._clock()
+        if self.named is not None:
+            self.vehicle = addr             # the user named it: nobody else is a candidate
+            return c
+        if now - c.first_t < ADMIT_WINDOW_S:
+            return None
+        # A sender gone quiet (a vehicle that restarted on another port) claims nothing any more.
         rivals = tuple(o.addr for o in self.candidates.values()
                        if o.addr != addr and o.system_id == c.system_id and o.claims
                        and now - o.last_t < CLAIM_HOLD_S)
@@ -200,7 +218,8 @@ class PeerAdmission:
                 self._said_rivals.add(key)
                 names = ", ".join(f"{a[0]}:{a[1]}" for a in self.rivals)
                 self.notify(f"{len(self.rivals)} addresses claim to be system {c.system_id}: {names}; "
-                            "none is taken for the vehicle (sign the link with --signing-key)")
+                            "none is taken for the vehicle (name it with --vehicle-address HOST:PORT, "
+                            "or sign the link with --signing-key)")
             return None
         self.vehicle = addr
         self.rivals = ()
@@ -210,8 +229,12 @@ class PeerAdmission:
         """For the connect error: who was heard and why none was taken."""
         if self.rivals:
             names = ", ".join(f"{a[0]}:{a[1]}" for a in self.rivals)
-            return f"; several addresses claim the same system ({names}): none was taken"
+            return (f"; several addresses claim the same system ({names}): none was taken (name the "
+                    "vehicle with --vehicle-address HOST:PORT, or sign the link)")
         heard = sorted(self.candidates.values(), key=lambda c: -c.heartbeats)[:3]
+        if self.named is not None and not heard:
+            return (f"; only {self.named[0]}:{self.named[1]} (--vehicle-address) is taken for the vehicle, "
+                    f"and no vehicle HEARTBEAT came from there ({self.ignored} frames from other addresses ignored)")
         if not heard:
             return ""
         return (f"; heard HEARTBEATs, but no address sent {ADMIT_HEARTBEATS} of them with only finite, "
