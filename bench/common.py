@@ -75,6 +75,17 @@ def proc_stat_cpus() -> dict[str, list[int]]:
     return {f[0]: [int(x) for x in f[1:]] for f in (line.split() for line in lines) if f and f[0].startswith("cpu")}
 
 
+def process_cpu_s(pid: int) -> float | None:
+    """CPU time (s, user + system, all threads) process ``pid`` used so far, from /proc (Linux;
+    None elsewhere or once it is gone). Jiffy resolution (10 ms): over a run of seconds, a share
+    of a core to within a fraction of a percent."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def cpu_steal() -> tuple[int, int] | None:
     """(steal, total) jiffies of all cores (Linux; None elsewhere). Steal is time the hypervisor
     ran something else while this VM's vCPU wanted to run: the noise a shared VM adds to every

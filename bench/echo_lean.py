@@ -25,7 +25,7 @@ from offboard.controller import Controller
 from offboard.design import design_from_config
 from offboard.link import fastpath
 from offboard.link.encode import setpoint_frame
-from offboard.loop import ArrivalClock, spin_yield
+from offboard.link.arrival import ArrivalClock, spin_yield
 from offboard.state import VehicleState
 from offboard.trajectory import Hover
 

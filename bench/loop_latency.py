@@ -18,7 +18,9 @@ Times: a state is sent when the vehicle's sendto returns; a setpoint is received
 queued it at the vehicle's socket (SO_TIMESTAMPNS; see bench/vehicle.py), so the bench vehicle's
 own wake-up is not counted against the contender (it is reported apart, ``vehicle_wake_us``).
 
-Each run records the host's steal time (``host_steal_percent``, from /proc/stat: the share of
+Each run records the contender's CPU use over the measured window
+(``cpu_cores``, from /proc/PID/stat: 1.0 is one core all the time; for ``mavsdk-echo`` the
+Python process only, not its mavsdk_server) and the host's steal time (``host_steal_percent``, from /proc/stat: the share of
 CPU time the hypervisor gave to other guests while ours wanted it), so a figure carries how
 noisy the machine was while it was taken.
 
@@ -46,7 +48,7 @@ import tomlkit
 
 from offboard.cli.demo import free_udp_port
 
-from .common import RESULTS_DIR, cpu_steal, parser, progress, steal_percent, summarize, table, write_result
+from .common import RESULTS_DIR, cpu_steal, parser, process_cpu_s, progress, steal_percent, summarize, table, write_result
 from .vehicle import BenchVehicle, match_by_stamp, match_by_tag, match_latest_before, states_in_window
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -123,8 +125,11 @@ def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workd
     veh = BenchVehicle(port, rate_hz, stream_after_peer=name not in ECHOES)
     t_start = time.perf_counter_ns()
     window: dict[str, int] = {}
+    cpu: dict[str, tuple[int, float | None]] = {}     # the contender's CPU time at the window's ends
 
     def until(rec, now_ns: int) -> bool:
+        if "from" in window and "from" not in cpu and now_ns >= window["from"]:
+            cpu["from"] = (now_ns, process_cpu_s(proc.pid))
         if "from" not in window:
             ready = rec.engaged_t_ns if engaged_only(name) else rec.first_sp_t_ns
             if ready is not None:
@@ -133,7 +138,10 @@ def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workd
             elif now_ns - t_start > START_TIMEOUT_S * 1e9 or proc.poll() is not None:
                 return True
             return False
-        return now_ns >= window["to"]
+        if now_ns >= window["to"]:
+            cpu["to"] = (now_ns, process_cpu_s(proc.pid))
+            return True
+        return False
 
     steal0 = cpu_steal()
     try:
@@ -154,12 +162,21 @@ def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workd
            ("resends" if matcher(name) is match_latest_before else "unmatched"): other,
            "vehicle_late_ticks": rec.late_ticks, "latency_us": summarize(lat), "_samples": lat,
            "time_source": rec.time_source, "host_steal_percent": steal_percent(steal0, cpu_steal()),
-           "vehicle_wake_us": summarize((u - k) / 1e3 for u, k in zip(rec.sp_user_t_ns, rec.sp_t_ns))}
+           "vehicle_wake_us": summarize((u - k) / 1e3 for u, k in zip(rec.sp_user_t_ns, rec.sp_t_ns)),
+           "cpu_cores": cpu_cores(cpu)}
     if name in ("lean-busy", "offboard", "offboard-busy", "mavsdk-echo"):
         # The echo match and the latest-state match must agree when the echo is right.
         alt, _ = match_latest_before(rec, window["from"], True)
         out["latest_before_p50_us"] = float(np.median(alt)) if alt else None
     return out
+
+
+def cpu_cores(cpu: dict) -> float | None:
+    """The contender's CPU use over the measured window, in cores (1.0: one core all the time)."""
+    if "from" not in cpu or "to" not in cpu or None in (cpu["from"][1], cpu["to"][1]):
+        return None
+    wall_s = (cpu["to"][0] - cpu["from"][0]) / 1e9
+    return (cpu["to"][1] - cpu["from"][1]) / wall_s if wall_s > 0 else None
 
 
 def pooled(runs: list[dict]) -> dict:
@@ -172,6 +189,8 @@ def pooled(runs: list[dict]) -> dict:
             "latency_us": s, "run_p50_us": {"min": min(p50s), "max": max(p50s), "median": float(np.median(p50s))},
             "run_p99_us": {"min": min(p99s), "max": max(p99s), "median": float(np.median(p99s))},
             "answered_fraction": sum(r["answered"] for r in runs) / max(1, sum(r["states"] for r in runs)),
+            "cpu_cores": (float(np.median([r["cpu_cores"] for r in runs if r["cpu_cores"] is not None]))
+                          if any(r["cpu_cores"] is not None for r in runs) else None),
             "host_steal_percent_max": max((r["host_steal_percent"] for r in runs
                                            if r["host_steal_percent"] is not None), default=None),
             "per_run": [{k: v for k, v in r.items() if k != "_samples"} for r in runs]}
@@ -245,12 +264,12 @@ def main(argv: list[str] | None = None) -> int:
              "p50": r["latency_us"]["p50"], "p99": r["latency_us"]["p99"], "p99_9": r["latency_us"]["p99_9"],
              "max": r["latency_us"]["max"], "spread": f"{r['run_p50_us']['min']:.0f}-{r['run_p50_us']['max']:.0f}",
              "x50": r.get("mavsdk_echo_over_this_p50"), "x99": r.get("mavsdk_echo_over_this_p99"),
-             "ans": r["answered_fraction"], "steal": r["host_steal_percent_max"]} for r in rows]
+             "ans": r["answered_fraction"], "cpu": r["cpu_cores"], "steal": r["host_steal_percent_max"]} for r in rows]
     print(table(flat, [("rate", "Hz", "g"), ("contender", "contender", "s"), ("n", "n", "d"),
                        ("p50", "p50 µs", ".0f"), ("p99", "p99 µs", ".0f"), ("p99_9", "p99.9 µs", ".0f"),
                        ("max", "max µs", ".0f"), ("spread", "run p50 range", "s"),
                        ("x50", "MAVSDK/this p50", ".1f"), ("x99", "MAVSDK/this p99", ".1f"),
-                       ("ans", "answered", ".3f"), ("steal", "steal % (max)", ".1f")]))
+                       ("ans", "answered", ".3f"), ("cpu", "CPU (cores)", ".2f"), ("steal", "steal % (max)", ".1f")]))
     result = {"vehicle": "bench/vehicle.py (one thread, select; ATTITUDE_QUATERNION + LOCAL_POSITION_NED "
                          "per tick; t0 = after the sendto of LOCAL_POSITION_NED, t1 = recvfrom of the setpoint)",
               "matching": {"floor": "time_boot_ms echo", "lean-busy": "time_boot_ms echo",

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import gc
 import math
-import os
 import random
 from array import array
 import time
@@ -17,20 +16,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import MAX_RATE_HZ, MIN_RATE_HZ
+from .link.arrival import spin_yield
 
 # Timing samples kept per list: beyond this a uniform reservoir sample of all steps, so a long
 # flight's memory stays flat while its percentiles still describe the whole flight.
 MAX_TIMING_SAMPLES = 50_000
-
-
-def spin_yield() -> None:
-    """One turn of a busy-polling loop: let any other thread that is ready to run on this core
-    have it (sched_yield returns at once when none is), so polling takes only idle CPU time and a
-    simulator or another program on the same machine is not starved by it."""
-    _sched_yield()
-
-
-_sched_yield = getattr(os, "sched_yield", lambda: None)
 
 
 class Pacer:
@@ -108,46 +98,6 @@ class GarbageOffPath:
         gc.unfreeze()
         if self._was_enabled:
             gc.enable()
-
-
-# Intervals between states longer than this (s) are gaps (a pause, a reconnect), not the
-# stream's period, and do not move the estimate.
-MAX_STREAM_PERIOD_S = 0.1
-PERIOD_SMOOTHING = 0.05
-
-
-class ArrivalClock:
-    """When the next state should arrive (``time.monotonic()`` s), from when the last ones did.
-
-    The stream's period is a running average of the intervals between fresh states, so a
-    busy-polling wait can sleep until shortly before the next one is due and poll from there.
-    Before two states have come, the next is due at once (``-inf``).
-    """
-
-    def __init__(self) -> None:
-        self.period_s: float | None = None
-        self.last_s: float | None = None
-
-    def observe(self, t_s: float) -> None:
-        """A fresh state arrived at ``t_s``."""
-        if self.last_s is not None:
-            dt = t_s - self.last_s
-            if 0.0 < dt < MAX_STREAM_PERIOD_S:
-                self.period_s = dt if self.period_s is None else self.period_s + PERIOD_SMOOTHING * (dt - self.period_s)
-        self.last_s = t_s
-
-    def next_s(self) -> float:
-        if self.last_s is None or self.period_s is None:
-            return -math.inf
-        return self.last_s + self.period_s
-
-    def polling(self, now_s: float, spin_s: float) -> bool:
-        """Whether a busy-polling wait should poll at ``now_s``: from ``spin_s`` before the next
-        state is due until one period after it. Outside that (the period not known yet, or the
-        state late by a whole period: lost, or the vehicle gone) it should sleep until a
-        datagram comes, so a dead link does not spin a core."""
-        nxt = self.next_s()
-        return nxt - spin_s <= now_s <= nxt + (self.period_s or 0.0)
 
 
 @dataclass

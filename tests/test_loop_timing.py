@@ -4,7 +4,10 @@ from __future__ import annotations
 import gc
 import math
 
-from offboard.loop import MAX_STREAM_PERIOD_S, ArrivalClock, GarbageOffPath
+import pytest
+
+from offboard.link.arrival import MAX_STREAM_PERIOD_S, ArrivalClock
+from offboard.loop import GarbageOffPath
 
 
 def test_arrival_clock_learns_the_stream_period_and_ignores_gaps():
@@ -74,3 +77,27 @@ def test_arrival_clock_polls_only_around_the_next_state():
     assert c.polling(0.0098, 0.0003) and c.polling(0.0105, 0.0003)
     assert not c.polling(0.0115, 0.0003)                # a period late: lost or gone, sleep
     assert c.polling(0.0095, 0.002)                     # wider than a period: all the time while it streams
+
+
+def test_the_default_window_polls_shortly_around_the_next_state_and_sleeps_otherwise():
+    c = ArrivalClock()
+    for k in range(10):
+        c.observe(k * 0.001)                            # next due at 10 ms
+    assert c.polling(0.00991, 100e-6, 100e-6) and c.polling(0.01009, 100e-6, 100e-6)
+    assert not c.polling(0.0102, 100e-6, 100e-6)        # 200 µs late: sleep until it comes
+    assert not c.polling(0.0098, 100e-6, 100e-6)        # too early
+
+
+def test_the_alarm_learns_how_late_sleeps_return_and_rings_that_much_earlier():
+    c = ArrivalClock()
+    assert c.alarm_s(100e-6) == -math.inf               # period unknown: no alarm, sleep until data
+    for k in range(10):
+        c.observe(k * 0.001)
+    assert c.alarm_s(100e-6) == pytest.approx(0.0099)
+    for _ in range(100):
+        c.woke(1.0, 1.0 + 80e-6)                        # every sleep returned 80 µs late
+    assert c.wake_late_s == pytest.approx(80e-6, rel=1e-3)
+    assert c.alarm_s(100e-6) == pytest.approx(0.0099 - 80e-6)
+    c.woke(1.0, 0.9)                                    # early (never): counts as on time
+    c.woke(1.0, 2.0)                                    # a descheduled second: bounded
+    assert 0.0 <= c.wake_late_s <= 300e-6

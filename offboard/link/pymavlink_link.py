@@ -12,9 +12,9 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from ..loop import ArrivalClock, spin_yield
 from ..state import Setpoint
 from . import CommandResult, LinkCounters, StreamResult, VehicleStatus
+from .arrival import WAKE_WINDOW_S, ArrivalClock, spin_yield
 from .assembler import StateAssembler, StateSample
 from .encode import encode_setpoint, setpoint_frame
 from .px4 import (CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND,
@@ -34,7 +34,7 @@ class PymavlinkLink:
     def __init__(self, url: str, on_frame=None, busy_poll_s: float = 0.0, **transport_kwargs):
         self.transport = Transport(url, on_frame=on_frame, **transport_kwargs)
         # Busy polling (see wait_fresh): poll the socket without sleeping from this long (s)
-        # before each state is due; 0 sleeps in select until a datagram comes.
+        # before each state is due until a period after; 0: only the short default window.
         if not (busy_poll_s >= 0.0 and math.isfinite(busy_poll_s)):
             raise ValueError(f"busy_poll_s must be finite and >= 0, got {busy_poll_s}")
         self.busy_poll_s = float(busy_poll_s)
@@ -102,25 +102,31 @@ class PymavlinkLink:
             return a.wait_fresh(mark, timeout_s)
         # Read the socket in this (the loop's) thread: see Transport.pump. Waking a process
         # that sleeps in select costs 50-150 µs on a VM (bench/loop_latency.py's
-        # vehicle_wake_us measures it on the other end), more than the rest of the step; busy
-        # polling from busy_poll_s before the state is due takes that off the path, for that
-        # share of a core.
+        # vehicle_wake_us measures it on the other end), more than the rest of the step; so the
+        # wait sleeps until shortly before the next state is due (ArrivalClock) and polls from
+        # there: for WAKE_WINDOW_S around it by default, from busy_poll_s before it until a
+        # period after it when asked to (that share of a core).
         # Each read takes every frame waiting, so the state used is the newest one there.
+        arrivals = self.arrivals
         deadline = time.monotonic() + timeout_s
-        spin = self.busy_poll_s
+        before = max(self.busy_poll_s, WAKE_WINDOW_S)
+        after = None if self.busy_poll_s else WAKE_WINDOW_S
         while not a.is_fresh(mark):
             now = time.monotonic()
             left = deadline - now
             if left <= 0:
                 return None
-            if spin and self.arrivals.polling(now, spin):
+            if arrivals.polling(now, before, after):
                 if not tr.poll():
                     spin_yield()
-            else:
-                until_poll = self.arrivals.next_s() - spin - now
-                tr.pump(min(left, until_poll) if spin and until_poll > 0 else left)
+                continue
+            alarm = arrivals.alarm_s(before)
+            if alarm <= now or alarm - now >= left:
+                tr.pump(left)           # late or lost, or not streaming yet: sleep until one comes
+            elif not tr.pump(alarm - now):
+                arrivals.woke(alarm, time.monotonic())
         s = a.latest()
-        self.arrivals.observe(s.state.time_s)
+        arrivals.observe(s.state.time_s)
         return s
 
     # --- sending -------------------------------------------------------------------------

@@ -1,0 +1,83 @@
+"""When the vehicle's next state should arrive, and how the loop waits for it.
+
+A process that sleeps in ``select`` until a datagram comes is woken 50-150 µs after it came on
+a VM (the kernel's wake-up, the hypervisor's), more than the rest of a control step. A process
+that is already awake and polling sees the datagram within a few microseconds. The state stream
+is periodic, so the loop can sleep until shortly before the next state is due and poll from
+there (:class:`ArrivalClock`): awake when it matters, asleep the rest of the period.
+
+Times are ``time.monotonic()`` seconds.
+"""
+from __future__ import annotations
+
+import math
+import os
+
+# Intervals between states longer than this (s) are gaps (a pause, a reconnect), not the
+# stream's period, and do not move the estimate.
+MAX_STREAM_PERIOD_S = 0.1
+PERIOD_SMOOTHING = 0.05
+# The default wait's poll window (s): from this long before a state is due until this long
+# after. At 1 kHz that is about a fifth of a core (2 x 100 µs a period, less when states come
+# on time), and it takes the wake-up off the path of every state that comes within it.
+WAKE_WINDOW_S = 100e-6
+# How late a timed sleep returns is learnt (running average, s) and the sleep ends that much
+# earlier, within these bounds.
+WAKE_LATE_SMOOTHING = 0.1
+MAX_WAKE_LATE_S = 300e-6
+
+
+def spin_yield() -> None:
+    """One turn of a busy-polling loop: let any other thread that is ready to run on this core
+    have it (sched_yield returns at once when none is), so polling takes only idle CPU time and a
+    simulator or another program on the same machine is not starved by it."""
+    _sched_yield()
+
+
+_sched_yield = getattr(os, "sched_yield", lambda: None)
+
+
+class ArrivalClock:
+    """When the next state should arrive, from when the last ones did.
+
+    The stream's period is a running average of the intervals between fresh states. Before two
+    states have come, the next is due at once (``-inf``). ``wake_late_s`` is how late a timed
+    sleep of this process returns (learnt by :meth:`woke`), so a wait can set its alarm that
+    much earlier.
+    """
+
+    def __init__(self) -> None:
+        self.period_s: float | None = None
+        self.last_s: float | None = None
+        self.wake_late_s = 0.0
+
+    def observe(self, t_s: float) -> None:
+        """A fresh state arrived at ``t_s``."""
+        if self.last_s is not None:
+            dt = t_s - self.last_s
+            if 0.0 < dt < MAX_STREAM_PERIOD_S:
+                self.period_s = dt if self.period_s is None else self.period_s + PERIOD_SMOOTHING * (dt - self.period_s)
+        self.last_s = t_s
+
+    def next_s(self) -> float:
+        if self.last_s is None or self.period_s is None:
+            return -math.inf
+        return self.last_s + self.period_s
+
+    def polling(self, now_s: float, before_s: float, after_s: float | None = None) -> bool:
+        """Whether a wait should poll at ``now_s``: from ``before_s`` before the next state is
+        due until ``after_s`` after it (default: one period). Outside that (the period not known
+        yet, or the state late: lost, or the vehicle gone) it should sleep until a datagram
+        comes, so a dead link does not spin a core."""
+        nxt = self.next_s()
+        return nxt - before_s <= now_s <= nxt + ((self.period_s or 0.0) if after_s is None else after_s)
+
+    def alarm_s(self, before_s: float) -> float:
+        """When a wait that polls from ``before_s`` before the next state should wake from its
+        sleep: that, less how late sleeps return (``-inf`` while the period is unknown)."""
+        return self.next_s() - before_s - self.wake_late_s
+
+    def woke(self, asked_s: float, now_s: float) -> None:
+        """A timed sleep meant to end at ``asked_s`` returned (without a datagram) at ``now_s``."""
+        late = min(max(now_s - asked_s, 0.0), MAX_WAKE_LATE_S)
+        self.wake_late_s += WAKE_LATE_SMOOTHING * (late - self.wake_late_s)
