@@ -18,7 +18,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from offboard.config import load_config
 from offboard.controller import Controller
@@ -63,8 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             if position is None:
                 continue
             t_ms, pos, vel = position
-            state = VehicleState(time.monotonic(), np.array(pos), np.array(vel), np.array(attitude[1]),
-                                 np.array(attitude[2]))
+            state = VehicleState(time.monotonic(), pos, vel, attitude[1], attitude[2])
             sp = controller.command(state, ref, 0.001)
             seq = (seq + 1) & 0xFF
             sock.sendto(setpoint_frame(sp, data[5], data[6], t_ms, seq, 1, 191)[1], addr)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -105,6 +106,34 @@ class StepInfo:
     @property
     def saturated(self) -> bool:
         return self.thrust_saturated or self.attitude_saturated
+
+
+class _Feedforward(NamedTuple):
+    """The reference's own command (Controller._feedforward): collective (N), tilt (rad), tilt
+    rates (rad/s) and the body rates (rad/s) of the reference attitude."""
+
+    thrust_n: float
+    phi_rad: float
+    theta_rad: float
+    phi_rate_rad_s: float
+    theta_rate_rad_s: float
+    rates_rad_s: tuple[float, float, float]
+
+
+class _LastStep(NamedTuple):
+    """What the last Controller.command computed, kept as it came (plain lists and floats) for
+    last_info, which makes the StepInfo off the state-to-setpoint path."""
+
+    error: list[float]
+    command: list[float] | tuple[float, ...]
+    unlimited: list[float]
+    wire: tuple[float, ...]
+    feedforward: _Feedforward
+    thrust_saturated: bool
+    attitude_saturated: bool
+    error_clamped: bool
+    integrating: bool
+    integral: tuple[float, float, float, float]
 
 
 class Controller:
@@ -291,11 +320,10 @@ class Controller:
         state-to-setpoint path: scalars are plain floats here because numpy's per-call cost on
         3- and 4-vectors would be most of the step."""
         pos, vel, q, w = state.position_ned_m, state.velocity_ned_m_s, state.attitude_quat, state.rates_frd_rad_s
-        # One tolist() per vector: indexing numpy arrays element by element costs more.
-        x, y, z = pos.tolist()
-        vx, vy, vz = vel.tolist()
-        qw, qx, qy, qz = q.tolist()
-        p, qq, r = w.tolist()
+        x, y, z = pos                   # plain floats, as the state carries them
+        vx, vy, vz = vel
+        qw, qx, qy, qz = q
+        p, qq, r = w
         xr, yr, zr = ref.position_ned_m.tolist()
         vxr, vyr, vzr = ref.velocity_ned_m_s.tolist()
         an, ae, ad = ref.accel_ned_m_s2.tolist()
@@ -315,10 +343,7 @@ class Controller:
             self._ground_down_m, self._ground_pending = z, False
         ground = self._ground_down_m
         if self.hover_estimator is not None:
-            # Only in the air (PX4 waits for its land detector): on the legs the thrust holds
-            # nothing up and the filter would learn a hover thrust of zero.
-            if self._last_sent is not None and dt_s > 0.0 and (ground is None or z < ground - AIRBORNE_HEIGHT_M):
-                self._remap_thrust(self.hover_estimator.update(self._last_sent[1], vz, dt_s))
+            self._learn_hover_thrust(z, vz, dt_s, ground)
         vx, vy, vz, jump = self.conditioner.update(x, y, z, vx, vy, vz, dt_s)
         off = self.ref_offset_m
         if jump is not None:
@@ -345,48 +370,10 @@ class Controller:
         if abs(ey) > ey_max:
             ey, clamped = math.copysign(ey_max, ey), True
 
-        # Feedforward: the thrust vector T b3 = m (g e3 - a_ref), seen in the heading frame.
-        if self.feedforward:
-            # Drag: the thrust also pushes k_v v_ref against the air (a_eff = a_ref + k_v/m v_ref).
-            kv = self.kv_m
-            an, ae, ad = an + kv * vxr, ae + kv * vyr, ad + kv * vzr
-            af, ar_ = c * an + s * ae, -s * an + c * ae
-            vzf = self.g - ad
-            t_ff = self.m * math.sqrt(af * af + ar_ * ar_ + vzf * vzf)
-            theta_ref = math.atan2(-af, vzf)
-            phi_ref = math.atan2(ar_, math.hypot(af, vzf))
-            # Tilt rate from the jerk: d/dt of the heading-frame thrust direction, the frame
-            # turning at the reference yaw rate (the vehicle follows it).
-            jr = ref.jerk_ned_m_s3
-            jn, je, jd = (0.0, 0.0, 0.0) if jr is None else jr.tolist()
-            if not math.isfinite(jn + je + jd):
-                raise ControllerError(f"non-finite reference jerk: {jr}")
-            if kv:
-                a0n, a0e, a0d = ref.accel_ned_m_s2.tolist()
-                jn, je, jd = jn + kv * a0n, je + kv * a0e, jd + kv * a0d
-            daf = c * jn + s * je + yaw_rate_ref * ar_
-            dar = -s * jn + c * je - yaw_rate_ref * af
-            # Thrust direction (-af, -ar, vzf) and its derivative (-daf, -dar, -jd).
-            h2 = af * af + vzf * vzf
-            theta_rate = (vzf * -daf - (-af) * -jd) / h2
-            h = math.sqrt(h2)
-            dh = ((-af) * -daf + vzf * -jd) / h
-            phi_rate = (h * dar - ar_ * dh) / (h2 + ar_ * ar_)
-            lim = self.max_tilt_rad
-            if abs(theta_ref) > lim:
-                theta_ref, theta_rate = math.copysign(lim, theta_ref), 0.0
-            if abs(phi_ref) > lim:
-                phi_ref, phi_rate = math.copysign(lim, phi_ref), 0.0
-            # Body rates of the reference attitude (T of seed 000 applied to the Euler rates).
-            sf, cf = math.sin(phi_ref), math.cos(phi_ref)
-            st, ct = math.sin(theta_ref), math.cos(theta_ref)
-            p_ref = phi_rate - st * yaw_rate_ref
-            q_ref = cf * theta_rate + sf * ct * yaw_rate_ref
-            r_ref = -sf * theta_rate + cf * ct * yaw_rate_ref
-        else:
-            t_ff, phi_ref, theta_ref = self.m * self.g, 0.0, 0.0
-            phi_rate = theta_rate = 0.0
-            p_ref, q_ref, r_ref = 0.0, 0.0, yaw_rate_ref
+        ff = self._feedforward(ref, c, s, an, ae, ad, vxr, vyr, vzr, yaw_rate_ref) if self.feedforward else \
+            _Feedforward(self.m * self.g, 0.0, 0.0, 0.0, 0.0, (0.0, 0.0, yaw_rate_ref))
+        t_ff, phi_ref, theta_ref = ff.thrust_n, ff.phi_rad, ff.theta_rad
+        p_ref, q_ref, r_ref = ff.rates_rad_s
 
         full = [ex, ey, ez, phi - phi_ref, theta - theta_ref, e_psi, evx, evy, evz,
                 p - p_ref, qq - q_ref, r - r_ref]
@@ -403,8 +390,8 @@ class Controller:
             u[3] += r_ref
         elif self.mode == "attitude":
             # Lead through the flight stack's attitude lag: the setpoint runs ahead by lag x rate.
-            u[1] += phi_ref + self.attitude_lag_s * phi_rate
-            u[2] += theta_ref + self.attitude_lag_s * theta_rate
+            u[1] += phi_ref + self.attitude_lag_s * ff.phi_rate_rad_s
+            u[2] += theta_ref + self.attitude_lag_s * ff.theta_rate_rad_s
         elif self.mode == "thrust-torque" and self.kw and self.feedforward:
             # the torque that holds the reference rates against rotational drag
             u[1] += self.kw * p_ref
@@ -417,29 +404,81 @@ class Controller:
         if self.hover_estimator is not None:
             self._last_sent = (command[0], values[0] * math.cos(phi) * math.cos(theta))
 
-        integrating = False
-        if self.has_integral and not (thrust_sat or att_sat) and dt_s > 0.0:
-            lim = self._integral_bounds
-            if lifting_off:
-                dxn = dyn = 0.0
-            for i, de in enumerate((dxn, dyn, ez, e_psi)):
-                I[i] = min(max(I[i] + de * dt_s, -lim[i]), lim[i])
-            integrating = True
-        self._last = (e, command, u, values, t_ff, phi_ref, theta_ref, thrust_sat, att_sat, clamped,
-                      integrating, tuple(I), (p_ref, q_ref, r_ref))
+        integrating = self.has_integral and not (thrust_sat or att_sat) and dt_s > 0.0
+        if integrating:
+            # World-frame errors (the integrals are world-frame); none sideways while lifting off.
+            self._integrate((0.0, 0.0) if lifting_off else (dxn, dyn), ez, e_psi, dt_s)
+        self._last = _LastStep(e, command, u, values, ff, thrust_sat, att_sat, clamped, integrating, tuple(I))
         return setpoint
+
+    def _learn_hover_thrust(self, down_m: float, vd_m_s: float, dt_s: float, ground_down_m: float | None) -> None:
+        """One step of the hover-thrust estimate from the last thrust sent and the climb rate;
+        only in the air (PX4 waits for its land detector): on the legs the thrust holds nothing
+        up and the filter would learn a hover thrust of zero."""
+        if self._last_sent is not None and dt_s > 0.0 and (
+                ground_down_m is None or down_m < ground_down_m - AIRBORNE_HEIGHT_M):
+            self._remap_thrust(self.hover_estimator.update(self._last_sent[1], vd_m_s, dt_s))
+
+    def _integrate(self, horizontal_m: tuple[float, float], down_m: float, yaw_rad: float, dt_s: float) -> None:
+        """Advance the integrals by the world-frame errors (m, rad) over ``dt_s``, clamped."""
+        I, lim = self._integral, self._integral_bounds
+        for i, de in enumerate((horizontal_m[0], horizontal_m[1], down_m, yaw_rad)):
+            I[i] = min(max(I[i] + de * dt_s, -lim[i]), lim[i])
+
+    def _feedforward(self, ref: Reference, c: float, s: float, an: float, ae: float, ad: float,
+                     vxr: float, vyr: float, vzr: float, yaw_rate_ref: float) -> _Feedforward:
+        """What the reference asks for by itself: the thrust vector T b3 = m (g e3 - a_ref), seen
+        in the heading frame (cos/sin of the current yaw ``c``, ``s``), as a collective (N) and a
+        tilt (rad), their rates from the jerk, and the body rates of that attitude."""
+        # Drag: the thrust also pushes k_v v_ref against the air (a_eff = a_ref + k_v/m v_ref).
+        kv = self.kv_m
+        an, ae, ad = an + kv * vxr, ae + kv * vyr, ad + kv * vzr
+        af, ar_ = c * an + s * ae, -s * an + c * ae
+        vzf = self.g - ad
+        t_ff = self.m * math.sqrt(af * af + ar_ * ar_ + vzf * vzf)
+        theta_ref = math.atan2(-af, vzf)
+        phi_ref = math.atan2(ar_, math.hypot(af, vzf))
+        # Tilt rate from the jerk: d/dt of the heading-frame thrust direction, the frame
+        # turning at the reference yaw rate (the vehicle follows it).
+        jr = ref.jerk_ned_m_s3
+        jn, je, jd = (0.0, 0.0, 0.0) if jr is None else jr.tolist()
+        if not math.isfinite(jn + je + jd):
+            raise ControllerError(f"non-finite reference jerk: {jr}")
+        if kv:
+            a0n, a0e, a0d = ref.accel_ned_m_s2.tolist()
+            jn, je, jd = jn + kv * a0n, je + kv * a0e, jd + kv * a0d
+        daf = c * jn + s * je + yaw_rate_ref * ar_
+        dar = -s * jn + c * je - yaw_rate_ref * af
+        # Thrust direction (-af, -ar, vzf) and its derivative (-daf, -dar, -jd).
+        h2 = af * af + vzf * vzf
+        theta_rate = (vzf * -daf - (-af) * -jd) / h2
+        h = math.sqrt(h2)
+        dh = ((-af) * -daf + vzf * -jd) / h
+        phi_rate = (h * dar - ar_ * dh) / (h2 + ar_ * ar_)
+        lim = self.max_tilt_rad
+        if abs(theta_ref) > lim:
+            theta_ref, theta_rate = math.copysign(lim, theta_ref), 0.0
+        if abs(phi_ref) > lim:
+            phi_ref, phi_rate = math.copysign(lim, phi_ref), 0.0
+        # Body rates of the reference attitude (T of seed 000 applied to the Euler rates).
+        sf, cf = math.sin(phi_ref), math.cos(phi_ref)
+        st, ct = math.sin(theta_ref), math.cos(theta_ref)
+        p_ref = phi_rate - st * yaw_rate_ref
+        q_ref = cf * theta_rate + sf * ct * yaw_rate_ref
+        r_ref = -sf * theta_rate + cf * ct * yaw_rate_ref
+        return _Feedforward(t_ff, phi_ref, theta_ref, phi_rate, theta_rate, (p_ref, q_ref, r_ref))
 
     def last_info(self) -> StepInfo:
         """The StepInfo of the last :meth:`command` (fresh arrays)."""
-        (e, command, u, values, t_ff, phi_ref, theta_ref, thrust_sat, att_sat, clamped,
-         integrating, integral, rates_ff) = self._last
-        return StepInfo(error=np.array(e), command=np.array(command, dtype=float),
-                        command_unlimited=np.array(u), setpoint=values,
-                        thrust_ff_n=t_ff, phi_ref_rad=phi_ref, theta_ref_rad=theta_ref,
-                        thrust_saturated=thrust_sat, attitude_saturated=att_sat, error_clamped=clamped,
-                        integrating=integrating, integral=integral,
+        last = self._last
+        ff = last.feedforward
+        return StepInfo(error=np.array(last.error), command=np.array(last.command, dtype=float),
+                        command_unlimited=np.array(last.unlimited), setpoint=last.wire,
+                        thrust_ff_n=ff.thrust_n, phi_ref_rad=ff.phi_rad, theta_ref_rad=ff.theta_rad,
+                        thrust_saturated=last.thrust_saturated, attitude_saturated=last.attitude_saturated,
+                        error_clamped=last.error_clamped, integrating=last.integrating, integral=last.integral,
                         error_names=self.error_names, command_names=self.command_names,
-                        rates_ff_rad_s=rates_ff)
+                        rates_ff_rad_s=ff.rates_rad_s)
 
     def _mix(self, wrench: list[float]) -> list[float]:
         """Rotor thrusts (N) for the wrench [T, Mx, My, Mz]: Mixer.mix, short-cut when it would

@@ -350,7 +350,7 @@ class Flight:
                         f"no attitude and local position state within {fc.connect_timeout_s:g} s of connecting "
                         f"(received {link.counters.rx_messages} messages); check that the vehicle has a local "
                         "position estimate and sends ATTITUDE_QUATERNION (or ATTITUDE) and LOCAL_POSITION_NED")
-        self._home = Home(first.state.position_ned_m.copy())
+        self._home = Home(np.array(first.state.position_ned_m, dtype=float))
         self._yaw0 = float(first.state.euler_rad[2])
         try:
             self._trajectory = traj_mod.load_trajectory(

@@ -7,25 +7,30 @@ body -> world.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from .frames import quat_to_euler
 
 
-@dataclass(frozen=True)
-class VehicleState:
+class VehicleState(NamedTuple):
     """One state estimate assembled from the vehicle's messages.
 
     ``time_s`` is the local monotonic time the newest part arrived; ``*_age_s`` fields are filled
     by the link at the moment the controller reads the state.
+
+    The vectors are tuples of plain floats, the one form the state has from the datagram to the
+    setpoint (the controller's arithmetic on 3- and 4-vectors is cheaper in floats than through
+    numpy's per-call cost); ``np.asarray(state.position_ned_m)`` where vector maths wants an
+    array. Immutable (a NamedTuple: building one costs half of a frozen dataclass's).
     """
 
     time_s: float
-    position_ned_m: np.ndarray          # (3,) north, east, down
-    velocity_ned_m_s: np.ndarray        # (3,) world frame
-    attitude_quat: np.ndarray           # (4,) w, x, y, z, body FRD -> world NED
-    rates_frd_rad_s: np.ndarray         # (3,) p, q, r
+    position_ned_m: tuple[float, float, float]             # north, east, down
+    velocity_ned_m_s: tuple[float, float, float]           # world frame
+    attitude_quat: tuple[float, float, float, float]       # w, x, y, z, body FRD -> world NED
+    rates_frd_rad_s: tuple[float, float, float]            # p, q, r
     attitude_age_s: float = 0.0
     position_age_s: float = 0.0
 
@@ -41,9 +46,8 @@ class VehicleState:
 
     def as_vector(self) -> np.ndarray:
         """The 12-state z = [x y z, phi theta psi, vx vy vz, p q r] of offboard.model."""
-        phi, theta, psi = self.euler_rad
-        return np.concatenate([self.position_ned_m, (phi, theta, psi), self.velocity_ned_m_s,
-                               self.rates_frd_rad_s])
+        return np.array((*self.position_ned_m, *self.euler_rad, *self.velocity_ned_m_s, *self.rates_frd_rad_s),
+                        dtype=float)
 
 
 @dataclass(frozen=True)

@@ -51,8 +51,8 @@ def fly(controller, plant_params: PlantParams, estimate: EstimateParams, traject
     out[0] = plant.snapshot().as_tuple()[1:]
     for k in range(ticks):
         t = k * dt
-        state = VehicleState(t, np.array([e.north_m, e.east_m, e.down_m]), np.array([e.vn_m_s, e.ve_m_s, e.vd_m_s]),
-                             np.array([e.qw, e.qx, e.qy, e.qz]), np.array([e.p_rad_s, e.q_rad_s, e.r_rad_s]))
+        state = VehicleState(t, (e.north_m, e.east_m, e.down_m), (e.vn_m_s, e.ve_m_s, e.vd_m_s),
+                             (e.qw, e.qx, e.qy, e.qz), (e.p_rad_s, e.q_rad_s, e.r_rad_s))
         sp = controller.command(state, trajectory.sample(t), dt)
         fs.accept_setpoint(setpoint_for_stack(controller.mode, sp, e.t_s))
         plant.set_rotor_commands(fs.tick(e, plant.on_ground, plant.crashed))

@@ -301,8 +301,23 @@ def test_a_busy_poll_reads_only_what_waits():
         # What the receive thread had not read yet when it stopped (the last state's frames).
         assert until(lambda: tr.poll() == 0, 5.0)
         reads = []
-        recv = tr._conn.recv
-        tr._conn.recv = lambda *a: reads.append(1) or recv(*a)
+
+        class CountingSocket:       # every read of the socket, whichever path makes it
+            def __init__(self, sock):
+                self._sock = sock
+
+            def recv(self, *a):
+                reads.append(1)
+                return self._sock.recv(*a)
+
+            def recvfrom(self, *a):
+                reads.append(1)
+                return self._sock.recvfrom(*a)
+
+            def __getattr__(self, name):
+                return getattr(self._sock, name)
+
+        tr._conn.port = CountingSocket(tr._conn.port)
         assert tr.poll() == 0 and reads == []
         send_state(100)
         assert tr.poll() == 2 and len(reads) == 2

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -30,8 +30,7 @@ REORDER_WINDOW_S = 1.0
 MAV_FRAME_BODY_FRD = 12
 
 
-@dataclass(frozen=True)
-class StateSample:
+class StateSample(NamedTuple):
     """A snapshot for the loop: the state (with ages filled), the vehicle clock, a freshness mark."""
 
     state: VehicleState
@@ -52,7 +51,7 @@ class StateAssembler:
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._waiters = 0
-        # Plain float tuples (a snapshot makes the arrays).
+        # Plain float tuples, as the state carries them.
         self._quat: tuple[float, float, float, float] | None = None
         self._rates = (0.0, 0.0, 0.0)
         self._pos: tuple[float, float, float] | None = None
@@ -107,11 +106,14 @@ class StateAssembler:
     def position(self, pos_ned_m, vel_ned_m_s, vehicle_time_s: float, from_odometry: bool = False):
         """A local position and world-frame velocity (LOCAL_POSITION_NED, or ODOMETRY while no
         LOCAL_POSITION_NED arrives)."""
-        p = tuple(map(float, pos_ned_m))
-        v = tuple(map(float, vel_ned_m_s))
-        if len(p) != 3 or len(v) != 3:
-            raise ValueError(f"position and velocity need 3 components, got {p}, {v}")
-        if not math.isfinite(sum(p) + sum(v)):
+        try:
+            x, y, z = pos_ned_m
+            vx, vy, vz = vel_ned_m_s
+        except ValueError:
+            raise ValueError(f"position and velocity need 3 components, got {pos_ned_m}, {vel_ned_m_s}") from None
+        # float() of a float is itself: the decoders' values pass as they are, others become floats.
+        p, v = (float(x), float(y), float(z)), (float(vx), float(vy), float(vz))
+        if not math.isfinite(p[0] + p[1] + p[2] + v[0] + v[1] + v[2]):
             self.rejected += 1
             return
         now = self._clock()
@@ -152,11 +154,8 @@ class StateAssembler:
         if self._quat is None or self._pos is None:
             return None
         now = self._clock()
-        # One array for the four vectors (one numpy call instead of four; each snapshot its own).
-        v = np.array(self._pos + self._vel + self._quat + self._rates)
-        state = VehicleState(time_s=max(self._att_t, self._pos_t), position_ned_m=v[0:3],
-                             velocity_ned_m_s=v[3:6], attitude_quat=v[6:10], rates_frd_rad_s=v[10:13],
-                             attitude_age_s=now - self._att_t, position_age_s=now - self._pos_t)
+        state = VehicleState(max(self._att_t, self._pos_t), self._pos, self._vel, self._quat, self._rates,
+                             now - self._att_t, now - self._pos_t)
         return StateSample(state, max(self._att_vt, self._pos_vt), (self._att_n, self._pos_n))
 
     def is_fresh(self, mark: tuple[int, int] | None) -> bool:

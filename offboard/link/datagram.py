@@ -208,6 +208,12 @@ class DatagramFramer:
         for n in pending.values():
             self._foreign(n)
 
+    def vehicle_datagram(self) -> None:
+        """A datagram was read from the socket while it is connected to the vehicle (what
+        :meth:`recv` notes for one from the vehicle's address)."""
+        self._vehicle_t = time.monotonic()
+        self.addr = self.connected_to
+
     def vehicle_quiet(self) -> bool:
         """No datagram from the vehicle's address for :data:`VEHICLE_QUIET_S` (or none known)."""
         return time.monotonic() - self._vehicle_t > VEHICLE_QUIET_S

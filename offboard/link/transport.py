@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from . import dialect, fastpath  # noqa: E402
 from . import CommandResult, FrameSink, LinkCounters, LinkError, NoHeartbeatError, VehicleStatus, normalize_url  # noqa: E402
 from ..signing import enable_signing  # noqa: E402
-from .datagram import DatagramFramer  # noqa: E402
+from .datagram import UDP_MAX_PACKET_LEN, DatagramFramer  # noqa: E402
 from .trust import PeerAdmission, RefusalReporter, coherent_state  # noqa: E402
 from .px4 import (MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER,  # noqa: E402
                   MAV_TYPE_ONBOARD_CONTROLLER, MODE_FLAG_SAFETY_ARMED, Px4Mode,
@@ -408,7 +408,21 @@ class Transport:
         """One datagram: a lone, unsigned, well-formed ATTITUDE_QUATERNION or LOCAL_POSITION_NED
         from the vehicle goes to its fast handler (_FAST_DONE); anything else goes to pymavlink
         exactly as ``recv_msg`` would (which counts and drops garbage and checks signatures)."""
-        data = conn.recv()
+        framer = self._framer
+        data = None
+        if framer is not None and framer.connected_to is not None and not conn.mav.buf_len():
+            # Kernel-filtered to the vehicle with nothing left in the parser: every datagram is
+            # the vehicle's, so the framer's per-datagram work (address checks, parse budgets)
+            # has nothing to decide. Its full path still runs when this read finds nothing (a
+            # refused port, a vehicle gone quiet: the framer's release).
+            try:
+                data = conn.port.recv(UDP_MAX_PACKET_LEN)
+            except OSError:
+                data = None
+            if data:
+                framer.vehicle_datagram()
+        if not data:
+            data = conn.recv()
         if not data and not conn.mav.buf_len():
             return None       # nothing came and nothing is left to parse (a busy poll's usual case)
         if data and self._fast_frame(conn, data):
@@ -421,11 +435,15 @@ class Transport:
         return msg
 
     def _fast_frame(self, conn, data: bytes) -> bool:
+        # One attribute read per fact: this runs for every state datagram, on the loop's path.
+        if self._signed:
+            return False       # signing is on: pymavlink checks signatures
         entry = self._fast.get(fastpath.frame_msg_id(data))
-        if entry is None or data[5] != self.target_system or data[6] != self.target_component or self._signed:
-            return False       # not a hot message from our vehicle, or signing is on: pymavlink's
+        if entry is None or data[5] != self.target_system or data[6] != self.target_component:
+            return False       # not a hot message from our vehicle: pymavlink's
+        framer = self._framer
         adm = self.admission
-        if adm is not None and self._framer.addr != adm.vehicle:
+        if adm is not None and framer.addr != adm.vehicle:
             return False       # not (yet) from the address taken for the vehicle: admission's
         decoder, key, handler = entry
         decoded = decoder(data)
@@ -436,8 +454,8 @@ class Transport:
         c.rx_messages += 1
         by_type = c.by_type
         by_type[key] = by_type.get(key, 0) + 1
-        if self._framer is not None:
-            self._framer.vehicle_seen()       # as for any frame from the vehicle
+        if framer is not None and framer.connected_to is None:
+            framer.vehicle_seen()       # as for any frame from the vehicle (once connected, done)
         try:
             handler(decoded)
         except Exception as e:  # as in _dispatch: a bug, not bad input
