@@ -248,14 +248,16 @@ class MavsdkLink:
 
         tr = self.transport
         msg = encode_setpoint(sp, tr.target_system or 1, tr.target_component or 1, time_boot_ms)
+        # The wire's values (checked, clipped and normalised by encode.wire_setpoint, their one
+        # owner) are what MAVSDK gets too.
         if isinstance(sp, RatesSetpoint):
             call, arg = self.offboard.set_attitude_rate, AttitudeRate(
-                math.degrees(sp.roll_rate_rad_s), math.degrees(sp.pitch_rate_rad_s),
-                math.degrees(sp.yaw_rate_rad_s), min(max(sp.thrust, 0.0), 1.0))
+                math.degrees(msg.body_roll_rate), math.degrees(msg.body_pitch_rate),
+                math.degrees(msg.body_yaw_rate), msg.thrust)
         elif isinstance(sp, AttitudeSetpoint):
-            phi, theta, psi = quat_to_euler(sp.attitude_quat)
+            phi, theta, psi = quat_to_euler(msg.q)
             call, arg = self.offboard.set_attitude, Attitude(
-                math.degrees(phi), math.degrees(theta), math.degrees(psi), min(max(sp.thrust, 0.0), 1.0))
+                math.degrees(phi), math.degrees(theta), math.degrees(psi), msg.thrust)
         elif isinstance(sp, ThrustTorqueSetpoint):
             # MAVSDK's set_actuator_control only stores the value for its 20 Hz timer (which each
             # call re-arms) and sends nothing at once: tell MAVSDK (offboard.start() needs a
