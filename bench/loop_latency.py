@@ -33,9 +33,12 @@ which credits a setpoint later than one period to a newer state: an optimistic f
     python -m bench.loop_latency                  # 100, 250, 500, 1000 Hz, 3 runs of 8 s each
     python -m bench.loop_latency --rates 1000 --runs 5 --duration 10
     python -m bench.loop_latency --smoke
+    python -m bench.loop_latency --rates 1000 --before /tmp/before   # a change against its base,
+                                                                     # side by side in one run
 """
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -112,17 +115,32 @@ def matcher(name: str):
     return match_by_tag if name == "mavsdk-echo" else match_latest_before
 
 
+BEFORE_SUFFIX = "@before"
+
+
+def base_name(name: str) -> str:
+    """The contender a name stands for: ``offboard-busy@before`` is ``offboard-busy`` run from the
+    ``--before`` source tree."""
+    return name.removesuffix(BEFORE_SUFFIX)
+
+
 def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workdir: Path,
-            busy_poll_us: float | None = BUSY_POLL_US) -> dict:
-    """One contender at one rate: start it, serve the state, measure, stop it."""
+            busy_poll_us: float | None = BUSY_POLL_US, before_tree: Path | None = None) -> dict:
+    """One contender at one rate: start it, serve the state, measure, stop it. A name ending in
+    ``@before`` runs the same contender from ``before_tree`` (another checkout of the project, on
+    this Python: the code before a change, measured in the same run as the code after it)."""
     port = free_udp_port()
     log_dir = workdir / f"log-{name}-{rate_hz:g}-{time.monotonic_ns()}"
     err_path = workdir / f"{name}.stderr"
     config = workdir / "bench_x500.toml"
+    cwd, env = ROOT, None
+    if name.endswith(BEFORE_SUFFIX):
+        cwd = before_tree
+        env = {**os.environ, "PYTHONPATH": str(before_tree)}
     with open(err_path, "w") as err:
-        proc = subprocess.Popen(contender_argv(name, port, rate_hz, config, log_dir, busy_poll_us), cwd=ROOT,
-                                stdout=subprocess.DEVNULL, stderr=err)
-    veh = BenchVehicle(port, rate_hz, stream_after_peer=name not in ECHOES)
+        proc = subprocess.Popen(contender_argv(base_name(name), port, rate_hz, config, log_dir, busy_poll_us), cwd=cwd,
+                                env=env, stdout=subprocess.DEVNULL, stderr=err)
+    veh = BenchVehicle(port, rate_hz, stream_after_peer=base_name(name) not in ECHOES)
     t_start = time.perf_counter_ns()
     window: dict[str, int] = {}
     cpu: dict[str, tuple[int, float | None]] = {}     # the contender's CPU time at the window's ends
@@ -131,7 +149,7 @@ def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workd
         if "from" in window and "from" not in cpu and now_ns >= window["from"]:
             cpu["from"] = (now_ns, process_cpu_s(proc.pid))
         if "from" not in window:
-            ready = rec.engaged_t_ns if engaged_only(name) else rec.first_sp_t_ns
+            ready = rec.engaged_t_ns if engaged_only(base_name(name)) else rec.first_sp_t_ns
             if ready is not None:
                 window["from"] = ready + int(warmup_s * 1e9)
                 window["to"] = window["from"] + int(duration_s * 1e9)
@@ -152,19 +170,20 @@ def run_one(name: str, rate_hz: float, duration_s: float, warmup_s: float, workd
         proc.wait(10)
     if "from" not in window:
         tail = err_path.read_text()[-1500:]
-        raise RuntimeError(f"{name} at {rate_hz:g} Hz never {'engaged' if engaged_only(name) else 'answered'} "
+        raise RuntimeError(f"{name} at {rate_hz:g} Hz never {'engaged' if engaged_only(base_name(name)) else 'answered'} "
                            f"(exit {proc.returncode}); its stderr ends:\n{tail}")
     rec = veh.rec
-    lat, other = matcher(name)(rec, window["from"], engaged_only(name))
+    kind = base_name(name)
+    lat, other = matcher(kind)(rec, window["from"], engaged_only(kind))
     n_states = states_in_window(rec, window["from"])
     out = {"contender": name, "rate_hz": rate_hz, "states": n_states, "answered": len(lat),
            "unanswered": max(0, n_states - len(lat)),
-           ("resends" if matcher(name) is match_latest_before else "unmatched"): other,
+           ("resends" if matcher(kind) is match_latest_before else "unmatched"): other,
            "vehicle_late_ticks": rec.late_ticks, "latency_us": summarize(lat), "_samples": lat,
            "time_source": rec.time_source, "host_steal_percent": steal_percent(steal0, cpu_steal()),
            "vehicle_wake_us": summarize((u - k) / 1e3 for u, k in zip(rec.sp_user_t_ns, rec.sp_t_ns)),
            "cpu_cores": cpu_cores(cpu)}
-    if name in ("lean-busy", "offboard", "offboard-busy", "mavsdk-echo"):
+    if kind in ("lean-busy", "offboard", "offboard-busy", "mavsdk-echo"):
         # The echo match and the latest-state match must agree when the echo is right.
         alt, _ = match_latest_before(rec, window["from"], True)
         out["latest_before_p50_us"] = float(np.median(alt)) if alt else None
@@ -231,23 +250,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--contenders", nargs="+", choices=CONTENDERS, default=list(CONTENDERS))
     p.add_argument("--busy-poll-us", type=float, default=BUSY_POLL_US,
                    help="offboard-busy's --busy-poll-us, and lean-busy's (default: one period, i.e. poll all the time)")
+    p.add_argument("--before", type=Path, default=None, metavar="TREE",
+                   help="also run each offboard contender from TREE, another checkout of this project "
+                        "(e.g. `git worktree add /tmp/before main`), as NAME@before in the same run")
     p.add_argument("--plot", type=Path, default=None, help=f"PNG (default {RESULTS_DIR}/latency.png)")
     args = p.parse_args(argv)
     if args.smoke:
         args.rates, args.runs, args.duration, args.warmup = [1000.0], 1, 0.5, 0.3
         if args.busy_poll_us is None:
             args.busy_poll_us = 100.0     # a tenth of a core, not a whole one: CI runs tests beside it
+    contenders = list(args.contenders)
+    if args.before is not None:
+        if not (args.before / "offboard" / "__init__.py").is_file():
+            p.error(f"--before {args.before}: not a checkout of this project (no offboard/__init__.py)")
+        contenders += [c + BEFORE_SUFFIX for c in args.contenders if c.startswith("offboard")]
     workdir = Path(tempfile.mkdtemp(prefix="bench-latency-"))
     try:
         bench_config(workdir)
         rows, plot_samples = [], {}
         for rate in args.rates:
-            runs: dict[str, list[dict]] = {c: [] for c in args.contenders}
+            runs: dict[str, list[dict]] = {c: [] for c in contenders}
             for run in range(args.runs):      # interleaved, so drift in the machine hits all alike
-                for c in args.contenders:
+                for c in contenders:
                     progress(f"loop_latency {rate:g} Hz, run {run + 1}/{args.runs}: {c} ({args.duration:g} s)")
-                    runs[c].append(run_one(c, rate, args.duration, args.warmup, workdir, args.busy_poll_us))
-            for c in args.contenders:
+                    runs[c].append(run_one(c, rate, args.duration, args.warmup, workdir, args.busy_poll_us,
+                                           args.before))
+            for c in contenders:
                 rows.append(pooled(runs[c]))
                 if rate == max(args.rates):
                     plot_samples[c] = [x for r in runs[c] for x in r["_samples"]]
@@ -281,6 +309,9 @@ def main(argv: list[str] | None = None) -> int:
                                   "x500, still vehicle); setpoints while armed in OFFBOARD",
               "runs": args.runs, "duration_s": args.duration, "warmup_s": args.warmup,
               "smoke": args.smoke, "rows": rows}
+    if args.before is not None:
+        rev = subprocess.run(["git", "-C", str(args.before), "rev-parse", "HEAD"], capture_output=True, text=True)
+        result["before"] = {"tree": str(args.before), "commit": rev.stdout.strip() or None}
     path = write_result("loop_latency", result, args.out, args.smoke)
     if plot_samples:
         png = args.plot or (path.parent / "latency.png")

@@ -42,12 +42,27 @@ def test_loop_latency_smoke(tmp_path):
         assert run["time_source"] in ("kernel", "recvmsg")
         assert run["vehicle_wake_us"]["n"] > 0
         assert run["host_steal_percent"] is None or 0.0 <= run["host_steal_percent"] <= 100.0
+        assert run["cpu_cores"] is None or 0.0 <= run["cpu_cores"] <= doc["machine"]["cores"] + 0.1
         lat = r["latency_us"]
         assert lat["n"] > 0, r
         assert 0 < lat["min"] <= lat["p50"] <= lat["p99"] <= lat["p99_9"] <= lat["max"]
         assert 0 < r["answered_fraction"] <= 1
         assert r["per_run"] and "_samples" not in r["per_run"][0]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.timeout(120)
+def test_loop_latency_runs_a_before_tree_beside_this_one(tmp_path):
+    """``--before TREE`` runs the offboard contenders from another checkout in the same run (here
+    this tree itself, which stands for any checkout); a path that is no checkout is refused."""
+    doc = smoke("loop_latency", tmp_path, "--contenders", "offboard", "--before", str(ROOT))
+    rows = {r["contender"]: r for r in doc["rows"]}
+    assert set(rows) == {"offboard", "offboard@before"}
+    assert rows["offboard@before"]["latency_us"]["n"] > 0
+    assert doc["before"]["tree"] == str(ROOT)
+    bad = subprocess.run([sys.executable, "-m", "bench.loop_latency", "--smoke", "--before", str(tmp_path)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--before" in bad.stderr and "Traceback" not in bad.stderr
 
 
 @pytest.mark.timeout(120)
