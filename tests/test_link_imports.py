@@ -22,10 +22,6 @@ ALLOWED_ABOVE = {
     "offboard.connection": "the connection-string rules the CLI shares (normalize_url)",
     "offboard.signing": "MAVLink 2 signing set on the connection the link opens",
 }
-# Still imported from above, to be moved down (the hot-path owner moves them into offboard.link):
-PENDING_MOVE = {
-    "offboard.loop": "ArrivalClock and spin_yield, the busy poll's clock in PymavlinkLink.wait_fresh",
-}
 
 
 def _module_name(path: Path) -> str:
@@ -66,7 +62,7 @@ def _graph() -> dict[str, set[str]]:
 
 def test_the_link_imports_from_above_only_the_values_it_carries():
     above = {(m, dep) for m, deps in _graph().items() for dep in deps if not dep.startswith("offboard.link")}
-    unexpected = {(m, dep) for m, dep in above if dep not in ALLOWED_ABOVE and dep not in PENDING_MOVE}
+    unexpected = {(m, dep) for m, dep in above if dep not in ALLOWED_ABOVE}
     assert not unexpected, f"the link imports from above it: {sorted(unexpected)}"
 
 
