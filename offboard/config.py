@@ -13,8 +13,9 @@ the CLI prints it and exits with status 2.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -23,7 +24,11 @@ try:
 except ModuleNotFoundError:  # Python 3.10 (Ubuntu 22.04, Jetson companions): the same parser, from PyPI
     import tomli as tomllib
 
-DESIGN_KINDS = ("poles", "lqr", "dlqr", "lqi", "rates", "attitude")
+# The design kinds each output mode (offboard.state.MODES) flies: the wrench designs give thrust
+# and torques, the reduced designs their own setpoints. The one list of kinds.
+DESIGN_FOR_MODE = {"thrust-torque": ("poles", "lqr", "dlqr", "lqi"), "rates": ("rates",),
+                   "attitude": ("attitude",)}
+DESIGN_KINDS = tuple(k for kinds in DESIGN_FOR_MODE.values() for k in kinds)
 GEOMETRIES = ("plus", "x")
 # Bounds of the loop rate (Hz): the link and the simulator are built for 1 kHz.
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0
@@ -44,6 +49,9 @@ class ConfigError(Exception):
 # --- a small schema checker -------------------------------------------------------------------
 
 Check = Callable[[Any], "str | None"]
+# A parser for a key whose value needs more than a kind and checks: (file, full key, value as
+# check_table left it, None when absent) -> the dataclass attribute's value.
+Parse = Callable[[Path, str, Any], Any]
 
 
 @dataclass(frozen=True)
@@ -54,6 +62,83 @@ class Field:
     required: bool = False
     default: Any = None
     checks: tuple[Check, ...] = ()
+
+
+# The metadata entry of a dataclass field that is a TOML key (see :func:`key`).
+KEY_METADATA = "offboard.config.key"
+
+
+@dataclass(frozen=True)
+class Key:
+    """What a dataclass field says about its TOML key: the key's name in the file (``toml``), the
+    sub-table it sits in (``section``, e.g. ``limits`` for ``[controller.limits]``), how it is
+    checked (``field``) and, when a kind is not enough, how it is parsed (``parse``)."""
+
+    field: Field
+    toml: str | None = None
+    section: str | None = None
+    parse: Parse | None = None
+
+
+def key(kind: str, default: Any = dataclasses.MISSING, *checks: Check, toml: str | None = None,
+        section: str | None = None, parse: Parse | None = None) -> Any:
+    """A dataclass field that is also a TOML key: its kind, default, checks, TOML name (default:
+    the attribute's) and sub-table, in one place. No default: the key is required. A dict default
+    is copied for each instance. ``parse`` is given None for an absent key and returns the
+    attribute's value. :func:`table_schema` and :func:`parse_table` read it back."""
+    required = default is dataclasses.MISSING
+    mutable = isinstance(default, dict)
+    in_file = None if required or mutable or parse is not None else default
+    spec = Key(Field(kind, required, in_file, tuple(checks)), toml, section, parse)
+    extra: dict[str, Any] = {}
+    if mutable:
+        extra["default_factory"] = lambda: dict(default)
+    elif not required:
+        extra["default"] = default
+    return dataclasses.field(metadata={KEY_METADATA: spec}, **extra)
+
+
+def _keys(cls: type) -> list[tuple[dataclasses.Field, Key]]:
+    return [(f, f.metadata[KEY_METADATA]) for f in dataclasses.fields(cls) if KEY_METADATA in f.metadata]
+
+
+def table_schema(cls: type, section: str | None = None, extra: Mapping[str, Field] | None = None
+                 ) -> dict[str, Field]:
+    """The schema (TOML key -> :class:`Field`) of the table ``cls`` is parsed from, built from its
+    fields' :func:`key` metadata: the keys of ``section`` (None: the table itself, where each
+    sub-table is one ``table`` key), after the ``extra`` keys the file may hold but ``cls`` does
+    not keep."""
+    out: dict[str, Field] = dict(extra or {})
+    for f, k in _keys(cls):
+        if k.section == section:
+            out[k.toml or f.name] = k.field
+        elif section is None and k.section not in out:
+            out[k.section] = Field("table")
+    return out
+
+
+def parse_table(cls: type, path: str | Path, prefix: str, table: Any,
+                extra: Mapping[str, Field] | None = None) -> dict[str, Any]:
+    """Check ``table`` (the file's ``[prefix]``) against ``cls``'s :func:`table_schema`, its
+    sub-tables against theirs; return the attribute values of ``cls``: defaults filled in, each
+    ``parse`` applied. Cross-key checks and building ``cls`` are the caller's."""
+    path = Path(path)
+    top = check_table(path, prefix, table, table_schema(cls, None, extra))
+    sections: dict[str | None, dict[str, Any]] = {None: top}
+    for _, k in _keys(cls):
+        if k.section not in sections:
+            sections[k.section] = check_table(path, f"{prefix}.{k.section}", top[k.section] or {},
+                                              table_schema(cls, k.section))
+    values: dict[str, Any] = {}
+    for f, k in _keys(cls):
+        name = k.toml or f.name
+        value = sections[k.section][name]
+        if k.parse is not None:
+            value = k.parse(path, f"{prefix}.{k.section}.{name}" if k.section else f"{prefix}.{name}", value)
+        elif value is None and f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        values[f.name] = value
+    return values
 
 
 def positive(v: Any) -> str | None:
@@ -158,78 +243,122 @@ def check_number_map(path: str | Path, prefix: str, table: Any, names: tuple[str
     return {k: v for k, v in raw.items() if v is not None}
 
 
-# --- the typed result -------------------------------------------------------------------------
+# --- the typed result: each dataclass field is its TOML key (kind, default, checks in one place) ----
+
+POLE_LOOPS = ("roll", "pitch", "yaw", "vertical", "lateral", "longitudinal")
+# Names accepted in max_state / q (12-state design, plus the reduced designs' states), in the
+# order of the 12-state model z = [x y z, phi theta psi, vx vy vz, p q r] (offboard.model).
+STATE_NAMES = ("x", "y", "z", "phi", "theta", "psi", "vx", "vy", "vz", "p", "q", "r")
+INPUT_NAMES = ("T", "Mx", "My", "Mz", "p", "q", "r", "phi", "theta")
+# The states an integral design integrates, and the names of their integrals.
+INTEGRAL_NAMES = ("x", "y", "z", "psi")
+INTEGRAL_STATES = tuple(f"int_{n}" for n in INTEGRAL_NAMES)
+
+
+def _spin(s: Any) -> str | None:
+    return None if s in (-1, 1) else f"must be 1 (CCW) or -1 (CW), got {s}"
+
+
+def _as_given(path: Path, full: str, value: Any) -> Any:
+    """Keep the value as the file gives it (None when absent): the table's parser decides."""
+    return value
+
+
+def number_map(names: tuple[str, ...], check: Check = positive) -> Parse:
+    """A key holding a table of ``name = number`` with names from ``names`` (absent: empty)."""
+    return lambda path, full, value: check_number_map(path, full, value, names, check)
 
 
 @dataclass(frozen=True)
 class Rotor:
     """One rotor: position in the body FRD frame (m) and spin (+1 CCW seen from above, -1 CW)."""
 
-    forward_m: float
-    right_m: float
-    spin: int
+    forward_m: float = key("float", toml="forward")
+    right_m: float = key("float", toml="right")
+    spin: int = key("int", dataclasses.MISSING, _spin)
 
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Physical parameters, SI units, body frame FRD."""
+    """Physical parameters, SI units, body frame FRD: the ``[vehicle]`` table."""
 
-    mass_kg: float
-    inertia_kg_m2: tuple[float, float, float]
-    arm_length_m: float
-    torque_coefficient_m: float
-    max_rotor_thrust_n: float
-    geometry: str
-    gravity_m_s2: float = 9.80665
-    motor_time_constant_s: float = 0.02
-    rotors: tuple[Rotor, ...] = ()
+    mass_kg: float = key("float", dataclasses.MISSING, positive, toml="mass")
+    inertia_kg_m2: tuple[float, float, float] = key("vec3", dataclasses.MISSING, all_positive, toml="inertia")
+    arm_length_m: float = key("float", dataclasses.MISSING, positive, toml="arm_length")
+    torque_coefficient_m: float = key("float", dataclasses.MISSING, non_negative, toml="torque_coefficient")
+    max_rotor_thrust_n: float = key("float", dataclasses.MISSING, positive, toml="max_rotor_thrust")
+    geometry: str = key("str", "x", one_of(*GEOMETRIES, "custom"))
+    gravity_m_s2: float = key("float", 9.80665, positive, toml="gravity")
+    motor_time_constant_s: float = key("float", 0.02, non_negative, toml="motor_time_constant")
+    # Only with geometry = "custom" (parse_vehicle checks that and builds the Rotors).
+    rotors: tuple[Rotor, ...] = key("any", (), parse=_as_given)
     # Linear drag (seed 000's external r and n): force -k v on the world velocity, torque -k omega
     # on the body rates. Zero (the seed's drag-free model) when the file has no drag keys.
-    drag_linear_n_per_m_s: float = 0.0
-    drag_rotational_nm_per_rad_s: float = 0.0
+    drag_linear_n_per_m_s: float = key("float", 0.0, non_negative, toml="drag_linear")
+    drag_rotational_nm_per_rad_s: float = key("float", 0.0, non_negative, toml="drag_rotational")
 
     @property
     def hover_thrust_n(self) -> float:
         return self.mass_kg * self.gravity_m_s2
 
 
+# Keys of [vehicle] that no VehicleParams field keeps (read from Config.raw where needed).
+VEHICLE_EXTRA_KEYS = {"name": Field("str", default="")}
+
+
 @dataclass(frozen=True)
 class LoopSpec:
-    zeta: float
-    wn_rad_s: float
+    """One second-order loop of the pole-placement design: ``{ zeta = .., wn = rad/s }``."""
+
+    zeta: float = key("float", dataclasses.MISSING, positive)
+    wn_rad_s: float = key("float", dataclasses.MISSING, positive, toml="wn")
+
+
+def _poles(path: Path, full: str, raw: Any) -> dict[str, LoopSpec]:
+    poles: dict[str, LoopSpec] = {}
+    if raw is not None:
+        loops = check_table(path, full, raw, {n: Field("table") for n in POLE_LOOPS})
+        for name, spec in loops.items():
+            if spec is not None:
+                poles[name] = LoopSpec(**parse_table(LoopSpec, path, f"{full}.{name}", spec))
+    return poles
 
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """What to design and how fast the loop runs."""
+    """What to design and how fast the loop runs: the ``[controller]`` table and its
+    ``[controller.lqr]`` and ``[controller.limits]`` sub-tables."""
 
-    design: str = "lqr"
-    rate_hz: float = 250.0
+    design: str = key("str", "lqr", one_of(*DESIGN_KINDS))
+    rate_hz: float = key("float", 250.0, in_range(MIN_RATE_HZ, MAX_RATE_HZ))
     # The rates and attitude designs with integral action (LQI) on x, y, z (and psi for rates);
     # the thrust-torque family has its own kind for that ("lqi").
-    integral: bool = False
+    integral: bool = key("bool", False)
     # The flight stack's inner loop as a first-order lag (s) in the rates / attitude design: how
     # long its measured body rates (attitude) take to follow a setpoint. 0: ideal (the seed's).
-    rate_lag_s: float = 0.0
-    attitude_lag_s: float = 0.0
+    rate_lag_s: float = key("float", 0.0, in_range(0.0, 1.0))
+    attitude_lag_s: float = key("float", 0.0, in_range(0.0, 1.0))
     # The estimate as fed back (offboard.estimate): the time constant (s) that takes the reported
     # velocity's slow part from the position (0: off), and the position jump (m) that counts as
     # an estimator reset (0: off).
-    velocity_bias_tau_s: float = 0.0
-    estimate_jump_m: float = 0.0
+    velocity_bias_tau_s: float = key("float", 0.0, non_negative)
+    estimate_jump_m: float = key("float", 0.0, non_negative)
     # Estimate the normalised hover thrust in flight (offboard.hover_thrust) and map newtons to
     # the wire's thrust through it (rates and attitude modes).
-    hover_thrust_estimate: bool = False
-    poles: Mapping[str, LoopSpec] = field(default_factory=dict)
-    max_state: Mapping[str, float] = field(default_factory=dict)
-    max_input: Mapping[str, float] = field(default_factory=dict)
-    max_integral: Mapping[str, float] = field(default_factory=dict)
-    q: Mapping[str, float] = field(default_factory=dict)
-    r: Mapping[str, float] = field(default_factory=dict)
-    max_tilt_deg: float = 35.0
-    max_rate_dps: float = 220.0
-    min_thrust_frac: float = 0.05
-    max_thrust_frac: float = 0.95
+    hover_thrust_estimate: bool = key("bool", False)
+    poles: Mapping[str, LoopSpec] = key("table", {}, parse=_poles)
+    max_state: Mapping[str, float] = key("table", {}, section="lqr", parse=number_map(STATE_NAMES))
+    max_input: Mapping[str, float] = key("table", {}, section="lqr", parse=number_map(INPUT_NAMES))
+    max_integral: Mapping[str, float] = key("table", {}, section="lqr", parse=number_map(INTEGRAL_NAMES))
+    q: Mapping[str, float] = key("table", {}, section="lqr", parse=number_map(STATE_NAMES + INTEGRAL_STATES,
+                                                                             non_negative))
+    r: Mapping[str, float] = key("table", {}, section="lqr", parse=number_map(INPUT_NAMES))
+    # PX4's own defaults (MPC_TILTMAX_AIR-like tilt, MC_*RATE_MAX): the one owner of these numbers
+    # (sim_bridge's cascade takes them from here).
+    max_tilt_deg: float = key("float", 35.0, in_range(1.0, 89.0), section="limits")
+    max_rate_dps: float = key("float", 220.0, positive, section="limits")
+    min_thrust_frac: float = key("float", 0.05, in_range(0.0, 1.0), section="limits")
+    max_thrust_frac: float = key("float", 0.95, in_range(0.0, 1.0), section="limits")
 
 
 @dataclass(frozen=True)
@@ -241,93 +370,26 @@ class Config:
     raw: Mapping[str, Any]
 
 
-POLE_LOOPS = ("roll", "pitch", "yaw", "vertical", "lateral", "longitudinal")
-# Names accepted in max_state / q (12-state design, plus the reduced designs' states).
-STATE_NAMES = ("x", "y", "z", "phi", "theta", "psi", "vx", "vy", "vz", "p", "q", "r")
-INPUT_NAMES = ("T", "Mx", "My", "Mz", "p", "q", "r", "phi", "theta")
-INTEGRAL_NAMES = ("x", "y", "z", "psi")
-
-VEHICLE_SCHEMA = {
-    "name": Field("str", default=""),
-    "mass": Field("float", required=True, checks=(positive,)),
-    "inertia": Field("vec3", required=True, checks=(all_positive,)),
-    "arm_length": Field("float", required=True, checks=(positive,)),
-    "torque_coefficient": Field("float", required=True, checks=(non_negative,)),
-    "max_rotor_thrust": Field("float", required=True, checks=(positive,)),
-    "geometry": Field("str", default="x", checks=(one_of(*GEOMETRIES, "custom"),)),
-    "gravity": Field("float", default=9.80665, checks=(positive,)),
-    "motor_time_constant": Field("float", default=0.02, checks=(non_negative,)),
-    "drag_linear": Field("float", default=0.0, checks=(non_negative,)),         # N/(m/s)
-    "drag_rotational": Field("float", default=0.0, checks=(non_negative,)),     # N m/(rad/s)
-    "rotors": Field("any"),
-}
-
-CONTROLLER_SCHEMA = {
-    "design": Field("str", default="lqr", checks=(one_of(*DESIGN_KINDS),)),
-    "rate_hz": Field("float", default=250.0, checks=(in_range(MIN_RATE_HZ, MAX_RATE_HZ),)),
-    "integral": Field("bool", default=False),
-    "rate_lag_s": Field("float", default=0.0, checks=(in_range(0.0, 1.0),)),
-    "attitude_lag_s": Field("float", default=0.0, checks=(in_range(0.0, 1.0),)),
-    "velocity_bias_tau_s": Field("float", default=0.0, checks=(non_negative,)),
-    "estimate_jump_m": Field("float", default=0.0, checks=(non_negative,)),
-    "hover_thrust_estimate": Field("bool", default=False),
-    "poles": Field("table", default=None),
-    "lqr": Field("table", default=None),
-    "limits": Field("table", default=None),
-}
-
-LQR_SCHEMA = {
-    "max_state": Field("table", default=None),
-    "max_input": Field("table", default=None),
-    "max_integral": Field("table", default=None),
-    "q": Field("table", default=None),
-    "r": Field("table", default=None),
-}
-
-LIMITS_SCHEMA = {
-    "max_tilt_deg": Field("float", default=35.0, checks=(in_range(1.0, 89.0),)),
-    "max_rate_dps": Field("float", default=220.0, checks=(positive,)),
-    "min_thrust_frac": Field("float", default=0.05, checks=(in_range(0.0, 1.0),)),
-    "max_thrust_frac": Field("float", default=0.95, checks=(in_range(0.0, 1.0),)),
-}
-
-LOOP_SCHEMA = {
-    "zeta": Field("float", required=True, checks=(positive,)),
-    "wn": Field("float", required=True, checks=(positive,)),
-}
-
-
 def _rotors(path: Path, raw: Any) -> tuple[Rotor, ...]:
     if not isinstance(raw, list) or len(raw) < 4:
         raise ConfigError(path, "vehicle.rotors", "must be a list of at least 4 tables "
                           "{ forward = m, right = m, spin = 1 | -1 }")
-    schema = {"forward": Field("float", required=True), "right": Field("float", required=True),
-              "spin": Field("int", required=True, checks=(lambda s: None if s in (-1, 1) else
-                                                          f"must be 1 (CCW) or -1 (CW), got {s}",))}
-    out = []
-    for i, r in enumerate(raw):
-        t = check_table(path, f"vehicle.rotors[{i}]", r, schema)
-        out.append(Rotor(t["forward"], t["right"], t["spin"]))
-    return tuple(out)
+    return tuple(Rotor(**parse_table(Rotor, path, f"vehicle.rotors[{i}]", r)) for i, r in enumerate(raw))
 
 
 def parse_vehicle(path: Path, table: Any) -> VehicleParams:
-    v = check_table(path, "vehicle", table, VEHICLE_SCHEMA)
-    rotors: tuple[Rotor, ...] = ()
+    v = parse_table(VehicleParams, path, "vehicle", table, VEHICLE_EXTRA_KEYS)
     if v["geometry"] == "custom":
         if v["rotors"] is None:
             raise ConfigError(path, "vehicle.rotors", 'missing (required when geometry = "custom")')
-        rotors = _rotors(path, v["rotors"])
+        v["rotors"] = _rotors(path, v["rotors"])
     elif v["rotors"] is not None:
         raise ConfigError(path, "vehicle.rotors", f'only allowed with geometry = "custom", '
                           f'not {v["geometry"]!r}')
-    params = VehicleParams(
-        mass_kg=v["mass"], inertia_kg_m2=v["inertia"], arm_length_m=v["arm_length"],
-        torque_coefficient_m=v["torque_coefficient"], max_rotor_thrust_n=v["max_rotor_thrust"],
-        geometry=v["geometry"], gravity_m_s2=v["gravity"],
-        motor_time_constant_s=v["motor_time_constant"], rotors=rotors,
-        drag_linear_n_per_m_s=v["drag_linear"], drag_rotational_nm_per_rad_s=v["drag_rotational"])
-    n_rotors = len(rotors) if rotors else 4
+    else:
+        v["rotors"] = ()
+    params = VehicleParams(**v)
+    n_rotors = len(params.rotors) if params.rotors else 4
     total = n_rotors * params.max_rotor_thrust_n
     if total <= params.hover_thrust_n:
         raise ConfigError(path, "vehicle.max_rotor_thrust",
@@ -337,32 +399,11 @@ def parse_vehicle(path: Path, table: Any) -> VehicleParams:
 
 
 def parse_controller(path: Path, table: Any) -> ControllerConfig:
-    c = check_table(path, "controller", table or {}, CONTROLLER_SCHEMA)
-    poles: dict[str, LoopSpec] = {}
-    if c["poles"] is not None:
-        loops = check_table(path, "controller.poles", c["poles"], {n: Field("table") for n in POLE_LOOPS})
-        for name, spec in loops.items():
-            if spec is not None:
-                s = check_table(path, f"controller.poles.{name}", spec, LOOP_SCHEMA)
-                poles[name] = LoopSpec(s["zeta"], s["wn"])
-    lqr = check_table(path, "controller.lqr", c["lqr"] or {}, LQR_SCHEMA)
-    limits = check_table(path, "controller.limits", c["limits"] or {}, LIMITS_SCHEMA)
-    if limits["min_thrust_frac"] >= limits["max_thrust_frac"]:
+    c = parse_table(ControllerConfig, path, "controller", table or {})
+    if c["min_thrust_frac"] >= c["max_thrust_frac"]:
         raise ConfigError(path, "controller.limits.min_thrust_frac",
-                          f"must be below max_thrust_frac ({limits['max_thrust_frac']})")
-    return ControllerConfig(
-        design=c["design"], rate_hz=c["rate_hz"], integral=c["integral"],
-        rate_lag_s=c["rate_lag_s"], attitude_lag_s=c["attitude_lag_s"],
-        velocity_bias_tau_s=c["velocity_bias_tau_s"], estimate_jump_m=c["estimate_jump_m"],
-        hover_thrust_estimate=c["hover_thrust_estimate"], poles=poles,
-        max_state=check_number_map(path, "controller.lqr.max_state", lqr["max_state"], STATE_NAMES),
-        max_input=check_number_map(path, "controller.lqr.max_input", lqr["max_input"], INPUT_NAMES),
-        max_integral=check_number_map(path, "controller.lqr.max_integral", lqr["max_integral"],
-                                      INTEGRAL_NAMES),
-        q=check_number_map(path, "controller.lqr.q", lqr["q"], STATE_NAMES + tuple(
-            f"int_{n}" for n in INTEGRAL_NAMES), non_negative),
-        r=check_number_map(path, "controller.lqr.r", lqr["r"], INPUT_NAMES),
-        **limits)
+                          f"must be below max_thrust_frac ({c['max_thrust_frac']})")
+    return ControllerConfig(**c)
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ControllerConfig, VehicleParams
+from .config import DESIGN_FOR_MODE, INTEGRAL_STATES, STATE_NAMES, ControllerConfig, VehicleParams
 from .estimate import EstimateConditioner
 from .hover_thrust import HoverThrustEstimator
 from .frames import euler_to_quat, quat_to_euler
@@ -41,12 +41,8 @@ from .model import Mixer, allocation_matrix, max_collective_n, max_torques
 from .state import MODES, AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint, VehicleState
 from .trajectory import Reference
 
-DESIGN_FOR_MODE = {"thrust-torque": ("poles", "lqr", "dlqr", "lqi"), "rates": ("rates",),
-                   "attitude": ("attitude",)}
-
 # Every quantity an error vector can hold, in this order; a design picks its states from it.
-ERROR_NAMES = ("x", "y", "z", "phi", "theta", "psi", "vx", "vy", "vz", "p", "q", "r",
-               "int_x", "int_y", "int_z", "int_psi")
+ERROR_NAMES = STATE_NAMES + INTEGRAL_STATES
 UNITS = {"x": "m", "y": "m", "z": "m", "phi": "rad", "theta": "rad", "psi": "rad",
          "vx": "m_s", "vy": "m_s", "vz": "m_s", "p": "rad_s", "q": "rad_s", "r": "rad_s",
          "int_x": "m_s", "int_y": "m_s", "int_z": "m_s", "int_psi": "rad_s",

@@ -36,11 +36,10 @@ from typing import Any, Mapping
 import control
 import numpy as np
 
-from .config import Config, ControllerConfig, DESIGN_KINDS, LoopSpec, VehicleParams
+from .config import INTEGRAL_NAMES, INTEGRAL_STATES, Config, ControllerConfig, DESIGN_KINDS, LoopSpec, VehicleParams
 from .model import (STATE_ORDER, WRENCH_ORDER, Controllability, QuadModel, controllability, max_collective_n,
                     max_torques)
 
-INTEGRAL_STATES = ("int_x", "int_y", "int_z", "int_psi")
 RATES_STATES = STATE_ORDER[:9]
 RATES_INPUTS = ("T", "p", "q", "r")
 ATTITUDE_STATES = ("x", "y", "z", "vx", "vy", "vz")
@@ -93,7 +92,7 @@ INNER_STATES = {
     "attitude": {"lateral": ("phi",), "longitudinal": ("theta",)},
 }
 # The integral design adds each axis' integrator to the blocks that hold its position.
-INTEGRATOR_OF = {"y": "int_y", "x": "int_x", "z": "int_z", "psi": "int_psi"}
+INTEGRATOR_OF = dict(zip(INTEGRAL_NAMES, INTEGRAL_STATES))
 
 
 @dataclass(frozen=True)
@@ -241,7 +240,7 @@ def attitude_model(vehicle: VehicleParams, lag_s: float = 0.0
 def integral_selector(states: tuple[str, ...]) -> tuple[np.ndarray, tuple[str, ...]]:
     """C (k x n) picking the states that have an integrator (x, y, z, psi, those present), and the
     integrator names: d/dt int = C x."""
-    names = [n for n in ("x", "y", "z", "psi") if n in states]
+    names = [n for n in INTEGRAL_NAMES if n in states]
     C = np.zeros((len(names), len(states)))
     for row, name in enumerate(names):
         C[row, states.index(name)] = 1.0

@@ -8,13 +8,14 @@ None. Positions are local NED (m); altitude is height above the take-off point (
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
 
-from .config import Config, ConfigError, Field, check_table, in_range, non_negative, one_of, positive
+from .config import Config, ConfigError, in_range, key, non_negative, one_of, parse_table, positive
 from .state import MODES
+from .trajectory import TRAJECTORY_NAMES
 
 FAILSAFE_ACTIONS = ("hold", "land")
 
@@ -25,82 +26,62 @@ def _interval(v: Any) -> str | None:
     return None
 
 
-FLIGHT_SCHEMA = {
-    "mode": Field("str", default="thrust-torque", checks=(one_of(*MODES),)),
-    "trajectory": Field("str", default="figure8"),
-    "trajectory_options": Field("table", default=None),
-    "takeoff_altitude_m": Field("float", default=2.0, checks=(in_range(0.2, 100.0),)),
-    "takeoff_speed_m_s": Field("float", default=1.0, checks=(positive,)),
-    "land_speed_m_s": Field("float", default=0.5, checks=(positive,)),
-    "settle_s": Field("float", default=1.0, checks=(non_negative,)),
-    "pre_stream_s": Field("float", default=1.0, checks=(in_range(0.0, 30.0),)),
-    "max_tilt_deg": Field("float", default=45.0, checks=(in_range(1.0, 89.0),)),
-    "max_speed_m_s": Field("float", default=5.0, checks=(positive,)),
-    "altitude_band_m": Field("floats", default=(0.3, 10.0), checks=(_interval,)),
-    "geofence_north_m": Field("floats", default=(-10.0, 10.0), checks=(_interval,)),
-    "geofence_east_m": Field("floats", default=(-10.0, 10.0), checks=(_interval,)),
-    "failsafe": Field("str", default="land", checks=(one_of(*FAILSAFE_ACTIONS),)),
-    "state_max_age_s": Field("float", default=0.1, checks=(in_range(0.001, 5.0),)),
-    "heartbeat_timeout_s": Field("float", default=3.0, checks=(in_range(0.5, 60.0),)),
-    "connect_timeout_s": Field("float", default=15.0, checks=(positive,)),
-    "arm_timeout_s": Field("float", default=10.0, checks=(positive,)),
-    "busy_poll_us": Field("float", default=0.0, checks=(in_range(0.0, 1e6),)),
-    "check_path_before_arming": Field("bool", default=True),
-}
+def _trajectory_options(path, full: str, raw: Mapping[str, Any] | None) -> dict[str, dict[str, Any]]:
+    opts = raw or {}
+    for shape, table in opts.items():
+        if not isinstance(table, Mapping):
+            raise ConfigError(path, f"{full}.{shape}", "must be a table of options for that trajectory, e.g. "
+                              "figure8 = { period_s = 12.0 }")
+    return {k: dict(v) for k, v in opts.items()}
 
 
 @dataclass(frozen=True)
 class FlightConfig:
-    """The validated ``[flight]`` table (units in the names; altitudes above the start point)."""
+    """The validated ``[flight]`` table (units in the names; altitudes above the start point).
+    Each field is its TOML key: kind, default and checks (offboard.config.key)."""
 
-    mode: str = "thrust-torque"
-    trajectory: str = "figure8"
-    trajectory_options: Mapping[str, Any] = field(default_factory=dict)
-    takeoff_altitude_m: float = 2.0
-    takeoff_speed_m_s: float = 1.0
-    land_speed_m_s: float = 0.5
-    settle_s: float = 1.0
-    pre_stream_s: float = 1.0
-    max_tilt_deg: float = 45.0
-    max_speed_m_s: float = 5.0
-    altitude_band_m: tuple[float, float] = (0.3, 10.0)
-    geofence_north_m: tuple[float, float] = (-10.0, 10.0)
-    geofence_east_m: tuple[float, float] = (-10.0, 10.0)
-    failsafe: str = "land"
-    state_max_age_s: float = 0.1
-    heartbeat_timeout_s: float = 3.0
-    connect_timeout_s: float = 15.0
-    arm_timeout_s: float = 10.0
+    mode: str = key("str", "thrust-torque", one_of(*MODES))
+    trajectory: str = key("str", "figure8")
+    # Options per shape: { figure8 = { period_s = 12.0 }, file = { ... } }.
+    trajectory_options: Mapping[str, Any] = key("table", {}, parse=_trajectory_options)
+    takeoff_altitude_m: float = key("float", 2.0, in_range(0.2, 100.0))
+    takeoff_speed_m_s: float = key("float", 1.0, positive)
+    land_speed_m_s: float = key("float", 0.5, positive)
+    settle_s: float = key("float", 1.0, non_negative)
+    pre_stream_s: float = key("float", 1.0, in_range(0.0, 30.0))
+    max_tilt_deg: float = key("float", 45.0, in_range(1.0, 89.0))
+    max_speed_m_s: float = key("float", 5.0, positive)
+    altitude_band_m: tuple[float, float] = key("floats", (0.3, 10.0), _interval)
+    geofence_north_m: tuple[float, float] = key("floats", (-10.0, 10.0), _interval)
+    geofence_east_m: tuple[float, float] = key("floats", (-10.0, 10.0), _interval)
+    failsafe: str = key("str", "land", one_of(*FAILSAFE_ACTIONS))
+    state_max_age_s: float = key("float", 0.1, in_range(0.001, 5.0))
+    heartbeat_timeout_s: float = key("float", 3.0, in_range(0.5, 60.0))
+    connect_timeout_s: float = key("float", 15.0, positive)
+    arm_timeout_s: float = key("float", 10.0, positive)
     # Poll the link without sleeping from this long (µs) before each state is due (pymavlink
     # link); 0 sleeps until a datagram comes. Costs about busy_poll_us x rate of a core.
-    busy_poll_us: float = 0.0
+    busy_poll_us: float = key("float", 0.0, in_range(0.0, 1e6))
     # The reference path is checked against the envelope before anything arms. false flies a
     # path that leaves it, for the in-flight envelope failsafe to stop (its tests): said loudly.
-    check_path_before_arming: bool = True
+    check_path_before_arming: bool = key("bool", True)
 
     def options_for(self, trajectory: str) -> dict[str, Any]:
         """The options ``trajectory_options`` gives the named shape (a file: its "file" entry)."""
-        key = trajectory.lower() if trajectory.lower() in ("hover", "circle", "figure8") else "file"
-        return dict(self.trajectory_options.get(key, {}))
+        shape = trajectory.lower() if trajectory.lower() in TRAJECTORY_NAMES else "file"
+        return dict(self.trajectory_options.get(shape, {}))
 
     @classmethod
     def from_config(cls, cfg: Config) -> "FlightConfig":
-        t = check_table(cfg.path, "flight", cfg.raw.get("flight", {}), FLIGHT_SCHEMA)
-        opts = dict(t["trajectory_options"] or {})
-        for shape, table in opts.items():
-            if not isinstance(table, Mapping):
-                raise ConfigError(cfg.path, f"flight.trajectory_options.{shape}",
-                                  "must be a table of options for that trajectory, e.g. "
-                                  "figure8 = { period_s = 12.0 }")
-        t["trajectory_options"] = {k: dict(v) for k, v in opts.items()}
+        t = parse_table(cls, cfg.path, "flight", cfg.raw.get("flight", {}))
         lo, hi = t["altitude_band_m"]
         if not lo < t["takeoff_altitude_m"] < hi:
             raise ConfigError(cfg.path, "flight.takeoff_altitude_m",
                               f"must lie inside altitude_band_m ({lo:g}, {hi:g}), got {t['takeoff_altitude_m']:g}")
-        for key in ("geofence_north_m", "geofence_east_m"):
-            a, b = t[key]
+        for fence in ("geofence_north_m", "geofence_east_m"):
+            a, b = t[fence]
             if not a < 0.0 < b:
-                raise ConfigError(cfg.path, f"flight.{key}",
+                raise ConfigError(cfg.path, f"flight.{fence}",
                                   f"must contain the start point (0), got {[a, b]}")
         return cls(**t)
 

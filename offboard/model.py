@@ -16,10 +16,10 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
-from .config import Rotor, VehicleParams
+from .config import STATE_NAMES, Rotor, VehicleParams
 from .frames import euler_rates_matrix_inv, euler_to_rot
 
-STATE_ORDER = ("x", "y", "z", "phi", "theta", "psi", "vx", "vy", "vz", "p", "q", "r")
+STATE_ORDER = STATE_NAMES
 WRENCH_ORDER = ("T", "Mx", "My", "Mz")
 N_STATES = 12
 # Indices into the 12-state vector.

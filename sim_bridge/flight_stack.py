@@ -222,6 +222,10 @@ DEFAULT_MAX_TILT_RAD = math.radians(ControllerConfig.max_tilt_deg)
 DEFAULT_MAX_RATE_RAD_S = math.radians(ControllerConfig.max_rate_dps)
 
 
+# The flight stack's control loop rate (Hz) when [sim] control_rate_hz says nothing (PX4's 250 Hz).
+DEFAULT_CONTROL_RATE_HZ = 250.0
+
+
 def _clip(v: float, lim: float) -> float:
     return lim if v > lim else (-lim if v < -lim else v)
 
@@ -374,7 +378,7 @@ class Outputs:
 class FlightStack:
     """Modes, arming and failsafes on sim time; drives the plant's rotor commands."""
 
-    def __init__(self, vehicle, params: dict[str, float] | None = None, control_rate_hz: float = 250.0,
+    def __init__(self, vehicle, params: dict[str, float] | None = None, control_rate_hz: float = DEFAULT_CONTROL_RATE_HZ,
                  max_tilt_rad: float = DEFAULT_MAX_TILT_RAD, max_rate_rad_s: float = DEFAULT_MAX_RATE_RAD_S):
         self.vehicle = vehicle
         self.params = dict(PARAM_DEFAULTS)

@@ -24,6 +24,10 @@ from collections import deque
 from dataclasses import dataclass, field
 
 
+# Tilted past this on touching the ground is a crash (the [sim] crash_tilt_deg default).
+CRASH_TILT_DEG = 70.0
+
+
 @dataclass(frozen=True)
 class PlantParams:
     """The physical truth the simulator integrates (may differ from the design model).
@@ -49,7 +53,7 @@ class PlantParams:
     gust_time_constant_s: float = 2.0
     ground: bool = True
     crash_speed_m_s: float = 3.0
-    crash_tilt_rad: float = math.radians(70.0)
+    crash_tilt_rad: float = math.radians(CRASH_TILT_DEG)
     physics_rate_hz: float = 1000.0
 
     @property

@@ -27,17 +27,16 @@ file, ``sim.KEY`` and the problem.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from offboard.config import ConfigError, Field, check_table, in_range, non_negative, positive
+from offboard.config import ConfigError, all_positive, in_range, key, non_negative, parse_table, positive
 
-
-def _all_positive(v: Any) -> str | None:
-    return None if all(x > 0 for x in v) else f"every entry must be > 0, got {list(v)}"
+from .flight_stack import DEFAULT_CONTROL_RATE_HZ, PARAM_DEFAULTS
+from .plant import CRASH_TILT_DEG, EstimateParams, PlantParams, plant_params_from_vehicle
 
 
 def _home(v: Any) -> str | None:
@@ -48,121 +47,85 @@ def _home(v: Any) -> str | None:
     return None
 
 
-SIM_SCHEMA = {
-    "mass_scale": Field("float", default=1.0, checks=(positive,)),
-    "inertia_scale": Field("vec3", default=(1.0, 1.0, 1.0), checks=(_all_positive,)),
-    "motor_scale": Field("float", default=1.0, checks=(positive,)),
-    "motor_time_constant": Field("float", default=None, checks=(non_negative,)),
-    "rotor_scale": Field("floats", default=None, checks=(_all_positive,)),
-    "arm_scale": Field("float", default=1.0, checks=(positive,)),
-    "torque_coefficient_scale": Field("float", default=1.0, checks=(positive,)),
-    "drag_linear": Field("float", default=None, checks=(non_negative,)),
-    "drag_quadratic": Field("float", default=0.0, checks=(non_negative,)),
-    "drag_rotational": Field("float", default=None, checks=(non_negative,)),
-    "external_force": Field("vec3", default=(0.0, 0.0, 0.0)),
-    "external_moment": Field("vec3", default=(0.0, 0.0, 0.0)),
-    "wind": Field("vec3", default=(0.0, 0.0, 0.0)),
-    "gust_std": Field("float", default=0.0, checks=(non_negative,)),
-    "gust_time_constant": Field("float", default=2.0, checks=(positive,)),
-    "physics_rate_hz": Field("float", default=1000.0, checks=(in_range(100.0, 10000.0),)),
-    "control_rate_hz": Field("float", default=250.0, checks=(in_range(50.0, 1000.0),)),
-    "crash_speed": Field("float", default=3.0, checks=(positive,)),
-    "crash_tilt_deg": Field("float", default=70.0, checks=(in_range(1.0, 180.0),)),
-    "position_noise": Field("float", default=0.0, checks=(non_negative,)),
-    "velocity_noise": Field("float", default=0.0, checks=(non_negative,)),
-    "attitude_noise": Field("float", default=0.0, checks=(non_negative,)),
-    "rate_noise": Field("float", default=0.0, checks=(non_negative,)),
-    "position_bias": Field("vec3", default=(0.0, 0.0, 0.0)),
-    "position_drift": Field("float", default=0.0, checks=(non_negative,)),
-    "velocity_drift": Field("float", default=0.0, checks=(non_negative,)),
-    "drift_time_constant": Field("float", default=1.0, checks=(positive,)),
-    "max_stream_rate_hz": Field("float", default=1000.0, checks=(in_range(1.0, 1000.0),)),
-    "estimate_delay": Field("float", default=0.0, checks=(in_range(0.0, 1.0),)),
-    "estimator_settle": Field("float", default=1.0, checks=(non_negative,)),
-    "home": Field("floats", default=(47.397742, 8.545594, 488.0), checks=(_home,)),
-    "battery_cells": Field("int", default=4, checks=(in_range(1, 14),)),
-    "params": Field("table", default=None),
-}
+def _params(path: Path, full: str, raw: Any) -> dict[str, float]:
+    params: dict[str, float] = {}
+    for name, value in (raw or {}).items():
+        if name not in PARAM_DEFAULTS:
+            raise ConfigError(path, f"{full}.{name}",
+                              f"unknown parameter (known: {', '.join(sorted(PARAM_DEFAULTS))})")
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+            raise ConfigError(path, f"{full}.{name}", f"must be a finite number, got {value!r}")
+        params[name] = float(value)
+    return params
+
+
+_PLANT, _EST = PlantParams, EstimateParams   # their defaults are the plant's and the estimate's own
 
 
 @dataclass(frozen=True)
 class SimConfig:
-    """The validated ``[sim]`` table. Units in the names (SI, degrees only where named)."""
+    """The validated ``[sim]`` table. Units in the names (SI, degrees only where named). Each
+    field is its TOML key (offboard.config.key); a default that is the plant's, the estimate's
+    or the flight stack's own is taken from there."""
 
-    mass_scale: float = 1.0
-    inertia_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    motor_scale: float = 1.0
-    motor_time_constant_s: float | None = None
-    rotor_scale: tuple[float, ...] | None = None      # thrust scale of each rotor (times motor_scale)
-    arm_scale: float = 1.0                            # true rotor levers / the vehicle file's
-    torque_coefficient_scale: float = 1.0             # true rotor drag torque / the vehicle file's
-    drag_linear_n_per_m_s: float | None = None          # None: the vehicle's
-    drag_quadratic_n_per_m2_s2: float = 0.0
-    drag_rotational_nm_per_rad_s: float | None = None   # None: the vehicle's
-    external_force_body_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    external_moment_body_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    gust_std_m_s: float = 0.0
-    gust_time_constant_s: float = 2.0
-    physics_rate_hz: float = 1000.0
-    control_rate_hz: float = 250.0
-    crash_speed_m_s: float = 3.0
-    crash_tilt_deg: float = 70.0
-    position_noise_m: float = 0.0
-    velocity_noise_m_s: float = 0.0
-    attitude_noise_rad: float = 0.0
-    rate_noise_rad_s: float = 0.0
-    position_bias_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    position_drift_m: float = 0.0
-    velocity_drift_m_s: float = 0.0
-    drift_time_constant_s: float = 1.0
-    max_stream_rate_hz: float = 1000.0
-    estimate_delay_s: float = 0.0
-    estimator_settle_s: float = 1.0
-    home_lat_deg: float = 47.397742
-    home_lon_deg: float = 8.545594
-    home_alt_m: float = 488.0
-    battery_cells: int = 4
-    params: dict[str, float] = field(default_factory=dict)
+    mass_scale: float = key("float", 1.0, positive)
+    inertia_scale: tuple[float, float, float] = key("vec3", (1.0, 1.0, 1.0), all_positive)
+    motor_scale: float = key("float", 1.0, positive)
+    motor_time_constant_s: float | None = key("float", None, non_negative, toml="motor_time_constant")  # None: the vehicle's
+    rotor_scale: tuple[float, ...] | None = key("floats", None, all_positive)  # thrust scale of each rotor (times motor_scale)
+    arm_scale: float = key("float", 1.0, positive)                            # true rotor levers / the vehicle file's
+    torque_coefficient_scale: float = key("float", 1.0, positive)             # true rotor drag torque / the file's
+    drag_linear_n_per_m_s: float | None = key("float", None, non_negative, toml="drag_linear")      # None: the vehicle's
+    drag_quadratic_n_per_m2_s2: float = key("float", _PLANT.drag_quadratic_n_per_m2_s2, non_negative,
+                                            toml="drag_quadratic")
+    drag_rotational_nm_per_rad_s: float | None = key("float", None, non_negative, toml="drag_rotational")  # None: the vehicle's
+    external_force_body_n: tuple[float, float, float] = key("vec3", _PLANT.external_force_body_n, toml="external_force")
+    external_moment_body_nm: tuple[float, float, float] = key("vec3", _PLANT.external_moment_body_nm,
+                                                              toml="external_moment")
+    wind_ned_m_s: tuple[float, float, float] = key("vec3", _PLANT.wind_ned_m_s, toml="wind")
+    gust_std_m_s: float = key("float", _PLANT.gust_std_m_s, non_negative, toml="gust_std")
+    gust_time_constant_s: float = key("float", _PLANT.gust_time_constant_s, positive, toml="gust_time_constant")
+    physics_rate_hz: float = key("float", _PLANT.physics_rate_hz, in_range(100.0, 10000.0))
+    control_rate_hz: float = key("float", DEFAULT_CONTROL_RATE_HZ, in_range(50.0, 1000.0))
+    crash_speed_m_s: float = key("float", _PLANT.crash_speed_m_s, positive, toml="crash_speed")
+    crash_tilt_deg: float = key("float", CRASH_TILT_DEG, in_range(1.0, 180.0))
+    position_noise_m: float = key("float", _EST.position_noise_m, non_negative, toml="position_noise")
+    velocity_noise_m_s: float = key("float", _EST.velocity_noise_m_s, non_negative, toml="velocity_noise")
+    attitude_noise_rad: float = key("float", _EST.attitude_noise_rad, non_negative, toml="attitude_noise")
+    rate_noise_rad_s: float = key("float", _EST.rate_noise_rad_s, non_negative, toml="rate_noise")
+    position_bias_m: tuple[float, float, float] = key("vec3", _EST.position_bias_m, toml="position_bias")
+    position_drift_m: float = key("float", _EST.position_drift_m, non_negative, toml="position_drift")
+    velocity_drift_m_s: float = key("float", _EST.velocity_drift_m_s, non_negative, toml="velocity_drift")
+    drift_time_constant_s: float = key("float", _EST.drift_time_constant_s, positive, toml="drift_time_constant")
+    max_stream_rate_hz: float = key("float", 1000.0, in_range(1.0, 1000.0))   # the most any stream is sent at
+    estimate_delay_s: float = key("float", _EST.delay_s, in_range(0.0, 1.0), toml="estimate_delay")
+    estimator_settle_s: float = key("float", PARAM_DEFAULTS["SIM_EST_SETTLE_T"], non_negative,
+                                    toml="estimator_settle")
+    # lat deg, lon deg, alt m AMSL: PX4 SITL's default home (Zurich).
+    home: tuple[float, float, float] = key("floats", (47.397742, 8.545594, 488.0), _home)
+    battery_cells: int = key("int", 4, in_range(1, 14))
+    params: dict[str, float] = key("table", {}, parse=_params)          # [sim.params]: flight stack parameters
+
+    @property
+    def home_lat_deg(self) -> float:
+        return self.home[0]
+
+    @property
+    def home_lon_deg(self) -> float:
+        return self.home[1]
+
+    @property
+    def home_alt_m(self) -> float:
+        return self.home[2]
 
 
 def parse_sim_table(path: str | Path, table: Any) -> SimConfig:
     """Validate the raw ``[sim]`` table (None when absent). Raises ConfigError."""
-    from .flight_stack import PARAM_DEFAULTS
-
-    t = check_table(path, "sim", table or {}, SIM_SCHEMA)
-    params: dict[str, float] = {}
-    if t["params"] is not None:
-        for name, value in t["params"].items():
-            if name not in PARAM_DEFAULTS:
-                raise ConfigError(path, f"sim.params.{name}",
-                                  f"unknown parameter (known: {', '.join(sorted(PARAM_DEFAULTS))})")
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise ConfigError(path, f"sim.params.{name}", f"must be a finite number, got {value!r}")
-            params[name] = float(value)
-    lat, lon, alt = t["home"]
-    return SimConfig(
-        mass_scale=t["mass_scale"], inertia_scale=t["inertia_scale"], motor_scale=t["motor_scale"],
-        motor_time_constant_s=t["motor_time_constant"], rotor_scale=t["rotor_scale"],
-        arm_scale=t["arm_scale"], torque_coefficient_scale=t["torque_coefficient_scale"],
-        drag_linear_n_per_m_s=t["drag_linear"], drag_quadratic_n_per_m2_s2=t["drag_quadratic"],
-        drag_rotational_nm_per_rad_s=t["drag_rotational"],
-        external_force_body_n=t["external_force"], external_moment_body_nm=t["external_moment"],
-        wind_ned_m_s=t["wind"], gust_std_m_s=t["gust_std"], gust_time_constant_s=t["gust_time_constant"],
-        physics_rate_hz=t["physics_rate_hz"], control_rate_hz=t["control_rate_hz"],
-        crash_speed_m_s=t["crash_speed"], crash_tilt_deg=t["crash_tilt_deg"],
-        position_noise_m=t["position_noise"], velocity_noise_m_s=t["velocity_noise"],
-        attitude_noise_rad=t["attitude_noise"], rate_noise_rad_s=t["rate_noise"],
-        position_bias_m=t["position_bias"], estimate_delay_s=t["estimate_delay"],
-        position_drift_m=t["position_drift"], velocity_drift_m_s=t["velocity_drift"],
-        drift_time_constant_s=t["drift_time_constant"], max_stream_rate_hz=t["max_stream_rate_hz"],
-        estimator_settle_s=t["estimator_settle"], home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt,
-        battery_cells=t["battery_cells"], params=params)
+    return SimConfig(**parse_table(SimConfig, path, "sim", table or {}))
 
 
 def plant_params(vehicle, sim: SimConfig):
     """The plant's truth: the vehicle file's parameters with the [sim] deviations applied."""
-    from .plant import plant_params_from_vehicle
 
     ix, iy, iz = vehicle.inertia_kg_m2
     sx, sy, sz = sim.inertia_scale
@@ -194,8 +157,6 @@ def plant_params(vehicle, sim: SimConfig):
 
 
 def estimate_params(sim: SimConfig):
-    from .plant import EstimateParams
-
     return EstimateParams(position_noise_m=sim.position_noise_m, velocity_noise_m_s=sim.velocity_noise_m_s,
                           attitude_noise_rad=sim.attitude_noise_rad, rate_noise_rad_s=sim.rate_noise_rad_s,
                           position_bias_m=sim.position_bias_m, delay_s=sim.estimate_delay_s,

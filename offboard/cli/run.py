@@ -9,9 +9,10 @@ import sys
 import time
 from pathlib import Path
 
-from ..config import MAX_RATE_HZ, MIN_RATE_HZ, Config, ConfigError, load_config
+from ..config import DESIGN_FOR_MODE, MAX_RATE_HZ, MIN_RATE_HZ, Config, ConfigError, load_config
 from ..envelope import FlightConfig
 from ..state import MODES
+from ..trajectory import TRAJECTORY_NAMES
 
 DESCRIPTION = """\
 Connect to a vehicle (PX4 SITL, sim-bridge, a real flight controller), stream the state-feedback
@@ -72,12 +73,13 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    "+ thrust (what current PX4 takes), attitude = SET_ATTITUDE_TARGET quaternion + thrust")
     p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink",
                    help="MAVLink backend (default pymavlink)")
-    p.add_argument("--trajectory", help="hover | circle | figure8 | waypoint FILE (.toml or .csv) "
+    p.add_argument("--trajectory", help=f"{' | '.join(TRAJECTORY_NAMES)} | waypoint FILE (.toml or .csv) "
                    "(default: [flight] trajectory)")
     p.add_argument("--waypoints", metavar="N,E,ALT[,HOLD];...",
                    help="fly these waypoints instead of --trajectory: metres north, east and above the "
                    "start point (and seconds to hold), ';' between points, e.g. '2,0,2;2,2,2,1;0,0,2'")
-    p.add_argument("--rate-hz", type=float, help="control loop rate, 1..1000 Hz (default: [controller] rate_hz)")
+    p.add_argument("--rate-hz", type=float, help=f"control loop rate, {MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz "
+                   "(default: [controller] rate_hz)")
     p.add_argument("--sync", choices=("timer", "state"), default="timer",
                    help="timer: fixed-rate loop on the monotonic clock (default); state: one step per fresh "
                    "state (use it against a simulator in lockstep or faster than real time)")
@@ -124,10 +126,10 @@ def register(subparsers) -> None:
 def pick_design_kind(cfg: Config, mode: str) -> str:
     """The design a mode flies: rates -> rates, attitude -> attitude, thrust-torque -> the
     config's wrench design (lqi when the config names a reduced one)."""
-    if mode in ("rates", "attitude"):
-        return mode
+    if mode != "thrust-torque":
+        return DESIGN_FOR_MODE[mode][0]
     kind = cfg.controller.design
-    return kind if kind in ("poles", "lqr", "dlqr", "lqi") else "lqi"
+    return kind if kind in DESIGN_FOR_MODE[mode] else "lqi"
 
 
 @dataclasses.dataclass

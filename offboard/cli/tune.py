@@ -10,8 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..config import (MAX_RATE_HZ, MIN_RATE_HZ, DESIGN_KINDS, INPUT_NAMES, INTEGRAL_NAMES, POLE_LOOPS, STATE_NAMES, Config,
-                      ConfigError, LoopSpec, load_config)
+from ..config import (MAX_RATE_HZ, MIN_RATE_HZ, DESIGN_KINDS, INPUT_NAMES, INTEGRAL_NAMES, INTEGRAL_STATES, POLE_LOOPS,
+                      STATE_NAMES, Config, ConfigError, LoopSpec, load_config)
 
 EXAMPLES = """\
 examples:
@@ -102,7 +102,7 @@ def apply_overrides(config: Config, args: argparse.Namespace) -> Config:
         changes["rate_hz"] = args.rate_hz
     for flag, attr, names in (("max-state", "max_state", STATE_NAMES), ("max-input", "max_input", INPUT_NAMES),
                               ("max-integral", "max_integral", INTEGRAL_NAMES),
-                              ("q", "q", STATE_NAMES + tuple(f"int_{n}" for n in INTEGRAL_NAMES)),
+                              ("q", "q", STATE_NAMES + INTEGRAL_STATES),
                               ("r", "r", INPUT_NAMES)):
         given = _pairs(flag, getattr(args, attr), names, config)
         if given:
