@@ -259,6 +259,59 @@ def augment_integral(A: np.ndarray, B: np.ndarray, states: tuple[str, ...] = STA
     return A_aug, B_aug
 
 
+@dataclass(frozen=True)
+class LinearModel:
+    """The hover linearization a design kind is computed on: states and inputs in their orders,
+    A and B (continuous), the integral selector C (d/dt int = C x) when the design has integral
+    action, and the sample period of a discrete design."""
+
+    kind: str
+    states: tuple[str, ...]
+    inputs: tuple[str, ...]
+    A: np.ndarray
+    B: np.ndarray
+    C_int: np.ndarray | None = None
+    integrators: tuple[str, ...] = ()
+    dt_s: float | None = None
+
+    @property
+    def design_states(self) -> tuple[str, ...]:
+        """The states K acts on: the model's, then its integrators."""
+        return self.states + self.integrators
+
+    @property
+    def continuous(self) -> tuple[np.ndarray, np.ndarray]:
+        """A, B over :attr:`design_states` (the integrators appended), continuous time."""
+        return augment_integral(self.A, self.B, self.states) if self.integrators else (self.A, self.B)
+
+    @property
+    def as_designed(self) -> tuple[np.ndarray, np.ndarray]:
+        """A, B over :attr:`design_states` in the design's time: zero-order hold at dt_s for a
+        discrete design, else :attr:`continuous`."""
+        A, B = self.continuous
+        if self.dt_s is None:
+            return A, B
+        sysd = control.c2d(control.ss(A, B, np.eye(len(A)), 0), self.dt_s, method="zoh")
+        return np.asarray(sysd.A), np.asarray(sysd.B)
+
+
+def design_model(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str) -> LinearModel:
+    """The model design ``kind`` is computed on (what a stored K of that kind applies to)."""
+    if kind == "rates":
+        A, B, states = rates_model(vehicle, ccfg.rate_lag_s)
+        inputs = RATES_INPUTS
+    elif kind == "attitude":
+        A, B, states = attitude_model(vehicle, ccfg.attitude_lag_s)
+        inputs = ATTITUDE_INPUTS
+    else:
+        (A, B), states, inputs = wrench_model(vehicle), STATE_ORDER, WRENCH_ORDER
+    C, integrators = None, ()
+    if kind == "lqi" or (kind in ("rates", "attitude") and ccfg.integral):
+        C, integrators = integral_selector(tuple(states))
+    return LinearModel(kind, tuple(states), tuple(inputs), A, B, C, integrators,
+                       1.0 / ccfg.rate_hz if kind == "dlqr" else None)
+
+
 # --- the algebra ----------------------------------------------------------------------------------
 
 
@@ -379,7 +432,8 @@ def _warnings(loops: Mapping[str, LoopReport], rate_hz: float, ctrb: Controllabi
 
 def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig) -> Design:
     """Seed 001: second-order loops from (zeta, wn); four-state blocks from two pairs."""
-    A, B = wrench_model(vehicle)
+    m = design_model(vehicle, ccfg, "poles")
+    A, B = m.A, m.B
     spec = {name: ccfg.poles.get(name, DEFAULT_POLES[name]) for name in DEFAULT_POLES}
     K = np.zeros((4, 12))
     blocks = {
@@ -404,9 +458,8 @@ def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig) -> Design:
         Kfull = np.zeros_like(K)
         Kfull[j, idx] = Kb[0]
         loops[name] = analyse_loop(name, states, inp, STATE_ORDER, WRENCH_ORDER, A, B, Kfull, None)
-    return _finish("poles", STATE_ORDER, WRENCH_ORDER, vehicle, ccfg, A, B, K, None, loops,
-                   {"poles": {k: {"zeta": v.zeta, "wn": v.wn_rad_s} for k, v in spec.items()}},
-                   A, B)
+    return _finish(m, vehicle, ccfg, K, {"poles": {k: {"zeta": v.zeta, "wn": v.wn_rad_s} for k, v in spec.items()}},
+                   loops)
 
 
 def _lqr_weights(states, inputs, vehicle, ccfg, integral=False):
@@ -424,50 +477,22 @@ def _lqr_weights(states, inputs, vehicle, ccfg, integral=False):
 
 
 def design_lqr(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str = "lqr") -> Design:
-    """LQR (continuous), DLQR (zero-order hold at the loop rate) or LQI on the hover model."""
-    A, B = wrench_model(vehicle)
-    states, inputs = STATE_ORDER, WRENCH_ORDER
-    if kind == "lqi":
-        A, B = augment_integral(A, B)
-        states = STATE_ORDER + INTEGRAL_STATES
-    Q, R, spec = _lqr_weights(states, inputs, vehicle, ccfg, integral=(kind == "lqi"))
-    A_c, B_c = A, B
-    dt_s = None
-    if kind == "dlqr":
-        dt_s = 1.0 / ccfg.rate_hz
-        sysd = control.c2d(control.ss(A, B, np.eye(len(states)), 0), dt_s, method="zoh")
-        A, B = np.asarray(sysd.A), np.asarray(sysd.B)
-        K, _, _ = control.dlqr(A, B, Q, R)
+    """LQR on the kind's model (:func:`design_model`): continuous (``lqr``, ``rates``,
+    ``attitude``), zero-order hold at the loop rate (``dlqr``), or with integral action (``lqi``,
+    and ``rates``/``attitude`` with ``integral = true``) by python-control's
+    ``lqr(A, B, Q, R, integral_action=C)``, which appends the integrators itself."""
+    m = design_model(vehicle, ccfg, kind)
+    integral = m.C_int is not None
+    Q, R, spec = _lqr_weights(m.design_states, m.inputs, vehicle, ccfg, integral=integral)
+    if m.dt_s is not None:
+        K = control.dlqr(*m.as_designed, Q, R)[0]
+    elif integral:
+        K = control.lqr(m.A, m.B, Q, R, integral_action=m.C_int)[0]
     else:
-        K, _, _ = control.lqr(A, B, Q, R)
-    K = _clean(K)
-    loops = _loops(kind, states, inputs, A, B, K, dt_s)
-    return _finish(kind, states, inputs, vehicle, ccfg, A, B, K, dt_s, loops, spec, A_c, B_c)
-
-
-def design_reduced(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str) -> Design:
-    """LQR on the rates (thrust + body rates) or attitude (thrust + roll, pitch) model; LQI
-    (python-control's integral_action) when ``ccfg.integral``."""
-    if kind == "rates":
-        A, B, states = rates_model(vehicle, ccfg.rate_lag_s)
-        inputs = RATES_INPUTS
-    else:
-        A, B, states = attitude_model(vehicle, ccfg.attitude_lag_s)
-        inputs = ATTITUDE_INPUTS
-    if not ccfg.integral:
-        Q, R, spec = _lqr_weights(states, inputs, vehicle, ccfg)
-        K = _clean(control.lqr(A, B, Q, R)[0])
-        loops = _loops(kind, states, inputs, A, B, K, None)
-        return _finish(kind, states, inputs, vehicle, ccfg, A, B, K, None, loops, spec, A, B)
-    C, integrators = integral_selector(states)
-    aug_states = tuple(states) + integrators
-    Q, R, spec = _lqr_weights(aug_states, inputs, vehicle, ccfg, integral=True)
-    K = _clean(control.lqr(A, B, Q, R, integral_action=C)[0])
-    # The augmented model python-control designed on, for the analysis and the poles.
-    A_aug, B_aug = augment_integral(A, B, tuple(states))
-    loops = _loops(kind, aug_states, inputs, A_aug, B_aug, K, None)
-    return _finish(kind, aug_states, inputs, vehicle, ccfg, A_aug, B_aug, K, None, loops,
-                   {**spec, "integral": True}, A_aug, B_aug)
+        K = control.lqr(m.A, m.B, Q, R)[0]
+    if integral and kind != "lqi":
+        spec = {**spec, "integral": True}
+    return _finish(m, vehicle, ccfg, _clean(K), spec)
 
 
 def _clean(K: np.ndarray) -> np.ndarray:
@@ -478,15 +503,21 @@ def _clean(K: np.ndarray) -> np.ndarray:
     return K
 
 
-def _finish(kind, states, inputs, vehicle, ccfg, A, B, K, dt_s, loops, spec, A_c, B_c) -> Design:
-    ctrb = controllability(A_c, B_c, names=states)
+def _finish(m: LinearModel, vehicle: VehicleParams, ccfg: ControllerConfig, K: np.ndarray,
+            spec: Mapping[str, Any], loops: dict[str, LoopReport] | None = None) -> Design:
+    """The Design of gain ``K`` on model ``m``: poles, loop analysis (unless given), warnings."""
+    states, inputs = m.design_states, m.inputs
+    A, B = m.as_designed
+    ctrb = controllability(*m.continuous, names=states)
+    if loops is None:
+        loops = _loops(m.kind, states, inputs, A, B, K, m.dt_s)
     u_trim = np.zeros(len(inputs))
     u_trim[0] = vehicle.hover_thrust_n
     poles = np.linalg.eigvals(A - B @ K)
     order = np.lexsort((poles.imag, poles.real))
-    return Design(kind=kind, state_order=tuple(states), input_order=tuple(inputs), K=K, u_trim=u_trim,
-                  rate_hz=ccfg.rate_hz, dt_s=dt_s, A=A, B=B, poles=poles[order], controllability=ctrb,
-                  loops=loops, spec={"design": kind, "rate_hz": ccfg.rate_hz, **spec},
+    return Design(kind=m.kind, state_order=states, input_order=inputs, K=K, u_trim=u_trim,
+                  rate_hz=ccfg.rate_hz, dt_s=m.dt_s, A=A, B=B, poles=poles[order], controllability=ctrb,
+                  loops=loops, spec={"design": m.kind, "rate_hz": ccfg.rate_hz, **spec},
                   warnings=tuple(_warnings(loops, ccfg.rate_hz, ctrb)))
 
 
@@ -497,9 +528,16 @@ def design(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str | None = No
         raise ValueError(f"unknown design kind {kind!r} (one of {', '.join(DESIGN_KINDS)})")
     if kind == "poles":
         return design_poles(vehicle, ccfg)
-    if kind in ("lqr", "dlqr", "lqi"):
-        return design_lqr(vehicle, ccfg, kind)
-    return design_reduced(vehicle, ccfg, kind)
+    return design_lqr(vehicle, ccfg, kind)
+
+
+def design_from_gains(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str, K: np.ndarray,
+                      designed_from: Mapping[str, Any]) -> Design:
+    """The Design of a stored gain ``K`` of ``kind``: the kind's model, poles and loop analysis of
+    that K, no gain computed. ``K`` must be over :func:`design_model`'s states and inputs
+    (offboard.gains_file checks that first)."""
+    d = _finish(design_model(vehicle, ccfg, kind), vehicle, ccfg, np.asarray(K, dtype=float), {})
+    return dataclasses.replace(d, spec=dict(designed_from), from_gains=True)
 
 
 def design_from_config(cfg: Config, kind: str | None = None) -> Design:

@@ -25,7 +25,7 @@ import numpy as np
 import tomlkit
 
 from .config import Config, ConfigError, LoopSpec
-from .design import Design, _loops, _warnings, design_from_config
+from .design import Design, design_from_config, design_from_gains, design_model
 
 # [controller] settings that are compared on their own (rate_hz only matters to a discrete design).
 NOT_FINGERPRINTED = ("design", "rate_hz")
@@ -131,26 +131,22 @@ def why_stale(cfg: Config, stored: StoredGains, kind: str) -> str | None:
 
 
 def load_or_design(cfg: Config, kind: str | None = None) -> Design:
-    """The design the file's [gains] table stores when it still applies (checked first: a
-    malformed table is a ConfigError before anything is designed), else a fresh design whose
-    ``stale_gains`` says why the stored one was not used. The stored K is used as stored."""
+    """The design the file's [gains] table stores when it still applies, else a fresh design whose
+    ``stale_gains`` says why the stored one was not used. The stored table is checked first (a
+    malformed one is a ConfigError before anything is designed); stored gains that apply are used
+    as stored on the kind's model, and no gain is computed."""
     kind = kind or cfg.controller.design
     stored = parse_gains(cfg)
     stale = why_stale(cfg, stored, kind) if stored is not None else None
-    # The model (A, B) and the orders come with a design of the same kind.
-    fresh = design_from_config(cfg, kind)
     if stored is None or stale is not None:
+        fresh = design_from_config(cfg, kind)
         return dataclasses.replace(fresh, stale_gains=f"stored [gains] not used: {stale}" if stale else "")
-    if (stored.state_order, stored.input_order) != (fresh.state_order, fresh.input_order):
+    model = design_model(cfg.vehicle, cfg.controller, kind)
+    if (stored.state_order, stored.input_order) != (model.design_states, model.inputs):
         raise ConfigError(cfg.path, "gains.state_order", f"stored for states {list(stored.state_order)} and "
-                          f"inputs {list(stored.input_order)}, design {kind!r} has {list(fresh.state_order)} and "
-                          f"{list(fresh.input_order)}; rerun offboard tune --write")
-    K = stored.K
-    loops = _loops(fresh.kind, fresh.state_order, fresh.input_order, fresh.A, fresh.B, K, fresh.dt_s)
-    poles = np.linalg.eigvals(fresh.A - fresh.B @ K)
-    return dataclasses.replace(fresh, K=K, poles=poles[np.lexsort((poles.imag, poles.real))], loops=loops,
-                               spec=dict(stored.designed_from), from_gains=True,
-                               warnings=tuple(_warnings(loops, fresh.rate_hz, fresh.controllability)))
+                          f"inputs {list(stored.input_order)}, design {kind!r} has {list(model.design_states)} and "
+                          f"{list(model.inputs)}; rerun offboard tune --write")
+    return design_from_gains(cfg.vehicle, cfg.controller, kind, stored.K, stored.designed_from)
 
 
 def gains_table(d: Design, cfg: Config) -> dict[str, Any]:

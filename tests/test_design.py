@@ -256,3 +256,40 @@ def test_the_bryson_thrust_limit_takes_every_rotor_of_a_custom_geometry():
     hexa = dataclasses.replace(X500.vehicle, geometry="custom", rotors=rotors)
     limits = default_max_input(hexa, ("T",), X500.controller)
     assert limits["T"] == pytest.approx(0.5 * (6 * hexa.max_rotor_thrust_n - hexa.hover_thrust_n))
+
+
+def test_lqi_is_python_controls_integral_action_on_the_plain_model(monkeypatch):
+    # The wrench LQI (like the reduced designs with integral = true) hands python-control the
+    # 12-state model and the integral selector C (x, y, z, psi); it does not augment by hand.
+    calls = []
+    real = control.lqr
+
+    def spy(A, B, Q, R, **kw):
+        calls.append((np.shape(A), kw.get("integral_action")))
+        return real(A, B, Q, R, **kw)
+
+    monkeypatch.setattr(control, "lqr", spy)
+    d = design(X500.vehicle, X500.controller, "lqi")
+    (shape, C), = calls
+    assert shape == (12, 12) and C is not None
+    assert [STATE_ORDER[j] for j in np.argmax(C, axis=1)] == ["x", "y", "z", "psi"]
+    assert d.state_order[12:] == ("int_x", "int_y", "int_z", "int_psi") and d.K.shape == (4, 16)
+
+
+@pytest.mark.parametrize("kind", ["poles", "lqr", "dlqr", "lqi", "rates", "attitude"])
+@pytest.mark.parametrize("integral", [False, True])
+def test_a_stored_gain_on_its_model_reproduces_the_design(kind, integral):
+    # design_from_gains builds the same model the design computed K on: the closed loop of the
+    # designed K, taken as stored, has the design's poles and loop metrics.
+    from offboard.design import design_from_gains
+    ccfg = dataclasses.replace(X500.controller, integral=integral)
+    d = design(X500.vehicle, ccfg, kind)
+    stored = design_from_gains(X500.vehicle, ccfg, kind, d.K, d.spec)
+    assert stored.from_gains and stored.state_order == d.state_order and stored.input_order == d.input_order
+    np.testing.assert_allclose(stored.poles, d.poles, rtol=1e-9)
+    np.testing.assert_allclose(stored.A, d.A)
+    np.testing.assert_allclose(stored.B, d.B)
+    for name, loop in d.loops.items():
+        if kind == "poles" and name in ("roll", "pitch"):
+            continue           # the poles design reports these loops designed alone
+        assert stored.loops[name].settling_s == pytest.approx(loop.settling_s, nan_ok=True), name

@@ -188,3 +188,25 @@ def test_console_script_help():
     exe = shutil.which("offboard") or str(Path(sys.executable).parent / "offboard")
     p = subprocess.run([exe, "tune", "--help"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and "examples:" in p.stdout and "u = u_trim - K" in p.stdout
+
+
+def test_stored_gains_that_apply_are_used_without_designing(tmp_path, capsys, monkeypatch):
+    # Gains done once: with a [gains] table that applies, no gain is computed (no place, lqr or
+    # dlqr call); the stored K is flown as stored, analysed on the kind's model.
+    path = _written(tmp_path, capsys)
+    fresh = load_or_design(load_config(path), "lqi")
+    import offboard.design as design_mod
+
+    def refuse(*_a, **_k):
+        raise AssertionError("a gain was computed although the stored gains apply")
+
+    for name in ("lqr", "dlqr", "place", "acker"):
+        monkeypatch.setattr(design_mod.control, name, refuse)
+    d = load_or_design(load_config(path), "lqi")
+    assert d.from_gains and d.stale_gains == ""
+    np.testing.assert_array_equal(d.K, fresh.K)
+    np.testing.assert_allclose(d.poles, fresh.poles)
+    # A stale table needs a design: that one is computed (and here refused).
+    path.write_text(path.read_text().replace("mass = 2.0", "mass = 2.2"))
+    with pytest.raises(AssertionError, match="a gain was computed"):
+        load_or_design(load_config(path), "lqi")
