@@ -15,7 +15,7 @@ import numpy as np
 
 from .config import Config, ConfigError, in_range, key, non_negative, one_of, parse_table, positive
 from .state import MODES
-from .trajectory import TRAJECTORY_NAMES
+from .trajectory import TRAJECTORY_NAMES, trajectory_kind
 
 FAILSAFE_ACTIONS = ("hold", "land")
 
@@ -23,6 +23,14 @@ FAILSAFE_ACTIONS = ("hold", "land")
 def _interval(v: Any) -> str | None:
     if len(v) != 2 or not v[0] < v[1]:
         return f"must be [min, max] with min < max, got {list(v)}"
+    return None
+
+
+def _trajectory_name(v: str) -> str | None:
+    try:
+        trajectory_kind(v)
+    except ValueError as e:
+        return str(e)
     return None
 
 
@@ -41,7 +49,7 @@ class FlightConfig:
     Each field is its TOML key: kind, default and checks (offboard.config.key)."""
 
     mode: str = key("str", "thrust-torque", one_of(*MODES))
-    trajectory: str = key("str", "figure8")
+    trajectory: str = key("str", "figure8", _trajectory_name)     # a name or a waypoint file
     # Options per shape: { figure8 = { period_s = 12.0 }, file = { ... } }.
     trajectory_options: Mapping[str, Any] = key("table", {}, parse=_trajectory_options)
     takeoff_altitude_m: float = key("float", 2.0, in_range(0.2, 100.0))

@@ -33,6 +33,7 @@ def test_config_files_carry_a_valid_flight_table():
     ("altitude_band_m", [3.0, 1.0], "min < max"),
     ("takeoff_altitude_m", 20.0, "inside altitude_band_m"),
     ("state_max_age_s", 0.0, "must be in"),
+    ("trajectory", "spiral", "'spiral' is not a trajectory: give one of hover, circle, figure8"),
 ])
 def test_bad_flight_table_names_file_key_and_problem(tmp_path, key, value, problem):
     cfg = load_config(quick_config(tmp_path, **{key: value}))

@@ -59,6 +59,15 @@ def test_unknown_trajectory_is_a_config_error(tmp_path, capsys):
                   "hover, circle, figure8, a waypoint file ending in .toml or .csv, or waypoints:N,E,ALT;N,E,ALT...", err
 
 
+def test_an_unknown_trajectory_in_the_file_names_the_file_and_its_key(tmp_path, capsys):
+    # Issue 13: the trajectory name was taken for the path of the file at fault.
+    cfg = quick_config(tmp_path, trajectory="spiral")
+    assert main(["run", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"offboard: error: {cfg}: flight.trajectory: 'spiral' is not a trajectory"), err
+    assert "\n" not in err
+
+
 def test_no_vehicle_is_a_clear_message(tmp_path, capsys):
     cfg = quick_config(tmp_path, connect_timeout_s=0.5)
     port = free_udp_port()

@@ -193,7 +193,8 @@ def setup_flight(args) -> FlightSetup:
         from ..trajectory import INLINE_WAYPOINTS
         args.trajectory = INLINE_WAYPOINTS + waypoints
     trajectory = args.trajectory or fc.trajectory
-    check_trajectory(cfg, fc, trajectory, "--waypoints" if waypoints else "--trajectory")
+    check_trajectory(cfg, fc, trajectory, "--waypoints" if waypoints else "--trajectory" if args.trajectory
+                     else "flight.trajectory")
     return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller,
                        force_disarm=bool(getattr(args, "force_disarm", False)), gains=gains_in_use(cfg, design))
 
@@ -201,7 +202,8 @@ def setup_flight(args) -> FlightSetup:
 def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str = "--trajectory") -> None:
     """Build the trajectory once from a start at the origin so a bad name, file or option, or a
     path that leaves the geofence, the altitude band or max_speed_m_s, is a ConfigError before
-    anything connects (the flight checks again from where the vehicle really is)."""
+    anything connects (the flight checks again from where the vehicle really is). ``flag``: where
+    the trajectory came from (the flag, or flight.trajectory), named in the error with the file."""
     import numpy as np
 
     from ..envelope import Home, trajectory_outside
@@ -209,7 +211,7 @@ def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str =
     try:
         trajectory_kind(trajectory)
     except ValueError as e:
-        raise ConfigError(cfg.path, flag if trajectory != fc.trajectory else "flight.trajectory", str(e)) from None
+        raise ConfigError(cfg.path, flag, str(e)) from None
     try:
         traj = load_trajectory(trajectory, (0.0, 0.0, 0.0), fc.takeoff_altitude_m, **fc.options_for(trajectory))
     except ValueError as e:
@@ -219,8 +221,7 @@ def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str =
         print(f"offboard: WARNING: {cfg.path}: flight.check_path_before_arming = false: flying {trajectory} "
               f"although {why}; the in-flight envelope will stop it", file=sys.stderr)
     elif why:
-        raise ConfigError(cfg.path, flag if trajectory != fc.trajectory else "flight.trajectory",
-                          f"{trajectory}: {why}; nothing was armed")
+        raise ConfigError(cfg.path, flag, f"{trajectory}: {why}; nothing was armed")
 
 
 def check_connect(connect: str, baud: int = 57600) -> None:
