@@ -245,6 +245,10 @@ def test_step_metrics_match_a_step_response_integrated_by_hand():
         outside = np.nonzero(np.abs(y - y_ss) > 0.02 * abs(y_ss))[0]
         settling = t[outside[-1] + 1]
         assert loop.overshoot_pct == pytest.approx(overshoot, abs=0.05), loop.name
+        # Rise time 10 % -> 90 % of the final value (first crossings). python-control finds the
+        # crossings on its default time grid, coarser than this one: up to 3 % off (yaw, measured).
+        rise = t[np.argmax(y >= 0.9 * y_ss)] - t[np.argmax(y >= 0.1 * y_ss)]
+        assert loop.rise_s == pytest.approx(rise, rel=0.04), loop.name
         # python-control's own time grid puts its settling time up to a grid step later.
         assert loop.settling_s == pytest.approx(settling, rel=0.03), loop.name
 
@@ -293,3 +297,13 @@ def test_a_stored_gain_on_its_model_reproduces_the_design(kind, integral):
         if kind == "poles" and name in ("roll", "pitch"):
             continue           # the poles design reports these loops designed alone
         assert stored.loops[name].settling_s == pytest.approx(loop.settling_s, nan_ok=True), name
+
+
+def test_a_pure_second_order_loop_has_the_textbook_overshoot():
+    # Seed 001's roll loop (phi, p) placed at (zeta, wn) has no zero: its step response is
+    # wn^2 / (s^2 + 2 zeta wn s + wn^2), whose overshoot is 100 exp(-zeta pi / sqrt(1 - zeta^2)).
+    spec = SEED.controller.poles.get("roll", LoopSpec(0.7, 8.0))
+    loop = design(SEED.vehicle, SEED.controller, "poles").loops["roll"]
+    zeta = spec.zeta
+    assert loop.overshoot_pct == pytest.approx(100 * math.exp(-zeta * math.pi / math.sqrt(1 - zeta ** 2)), abs=0.05)
+    assert loop.zeta == pytest.approx(zeta) and loop.wn_rad_s == pytest.approx(spec.wn_rad_s)
