@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from ..config import ConfigError, load_config
+from ..state import MODES
 
 EXAMPLES = """\
 examples:
@@ -42,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "it does not, and how much margin there is.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", required=True, metavar="FILE", help="vehicle file (TOML)")
-    p.add_argument("--mode", choices=("thrust-torque", "rates", "attitude"),
+    p.add_argument("--mode", choices=MODES,
                    help="output mode (default: the file's flight.mode); rates and attitude fly the "
                         "simulated flight stack's inner loops")
     p.add_argument("--trials", type=int, metavar="N", help="number of vehicles (default: robust.trials, 1000)")
