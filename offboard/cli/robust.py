@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ..config import ConfigError, load_config
 from ..state import MODES
+from ..trajectory import TRAJECTORY_NAMES
 
 EXAMPLES = """\
 examples:
@@ -49,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trials", type=int, metavar="N", help="number of vehicles (default: robust.trials, 1000)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--trajectory", metavar="NAME|FILE",
-                   help="hover, circle, figure8 or a waypoint file (default: flight.trajectory)")
+                   help=f"{', '.join(TRAJECTORY_NAMES)} or a waypoint file (default: flight.trajectory)")
     p.add_argument("--range", action="append", default=[], metavar="KEY=LO:HI",
                    help="range of one factor (see below); KEY=VALUE fixes it; repeatable")
     p.add_argument("--when2fail", action="append", default=[], metavar="PARAM",
