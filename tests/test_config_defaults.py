@@ -11,15 +11,11 @@ import pytest
 from offboard.config import ConfigError, load_config
 from offboard.envelope import FlightConfig
 from sim_bridge.sim_config import parse_sim_table
+from test_config import GOOD
 
-MINIMAL = """\
-[vehicle]
-mass = 2.0
-inertia = [0.0217, 0.0217, 0.040]
-arm_length = 0.25
-torque_coefficient = 0.016
-max_rotor_thrust = 8.0
-"""
+# test_config's good vehicle without its one optional key: only the required ones.
+MINIMAL = GOOD.replace('geometry = "x"\n', "")
+assert "geometry" not in MINIMAL
 
 KEYS = {
     "vehicle": ("arm_length", "drag_linear", "drag_rotational", "geometry", "gravity", "inertia", "mass",
