@@ -28,7 +28,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from .batch_sim import FAILURES, BatchClosedLoop, Envelope, RefTable, TrialParams
-from .config import ConfigError, Field, check_table, in_range, non_negative, positive
+from .config import ConfigError, Field, check_table, in_range, key, non_negative, positive, table_schema
 from .controller import Controller
 from .model import allocation_matrix, max_collective_n
 
@@ -67,12 +67,20 @@ FACTORS: dict[str, Factor] = {
                       "estimate delay (default: the file's [sim] estimate_delay)"),
 }
 
+@dataclass(frozen=True)
+class Criteria:
+    """When a trial fails: its final position error (m), and how long (s) the commands may stay
+    saturated. Each field is its [robust] key (offboard.config.key)."""
+
+    final_error_m: float = key("float", 0.3, positive)
+    saturation_runaway_s: float = key("float", 1.0, positive)
+
+
 ROBUST_SCHEMA = {
     **{name: Field("any") for name in FACTORS},
     "trials": Field("int", default=1000, checks=(in_range(1, 10_000_000),)),
     "shard_trials": Field("int", default=500, checks=(in_range(1, 1_000_000),)),
-    "final_error_m": Field("float", default=0.3, checks=(positive,)),
-    "saturation_runaway_s": Field("float", default=1.0, checks=(positive,)),
+    **table_schema(Criteria),
     "hold_s": Field("float", default=None, checks=(non_negative,)),
 }
 
@@ -80,12 +88,6 @@ ROBUST_SCHEMA = {
 SIM_CENTRE = {"drag_linear": 0.0, "drag_quadratic": 0.0, "drag_rotational": 0.0, "position_noise": 0.0,
               "velocity_noise": 0.0, "attitude_noise": 0.0, "rate_noise": 0.0, "estimate_delay": 0.0,
               "gust_time_constant": 2.0, "physics_rate_hz": 1000.0}
-
-
-@dataclass(frozen=True)
-class Criteria:
-    final_error_m: float = 0.3
-    saturation_runaway_s: float = 1.0
 
 
 @dataclass(frozen=True)
