@@ -84,10 +84,13 @@ ROBUST_SCHEMA = {
     "hold_s": Field("float", default=None, checks=(non_negative,)),
 }
 
-# The [sim] keys the sweep centres on (sim_bridge validates the whole table when it flies).
-SIM_CENTRE = {"drag_linear": 0.0, "drag_quadratic": 0.0, "drag_rotational": 0.0, "position_noise": 0.0,
+# The [sim] keys the sweep centres on (sim_bridge validates the whole table when it flies), with
+# sim_bridge's defaults (offboard does not import sim_bridge; tests/test_robust.py holds them
+# against sim_bridge.sim_config.SimConfig). None: the vehicle's own value, as in sim_bridge.
+SIM_CENTRE = {"drag_linear": None, "drag_quadratic": 0.0, "drag_rotational": None, "position_noise": 0.0,
               "velocity_noise": 0.0, "attitude_noise": 0.0, "rate_noise": 0.0, "estimate_delay": 0.0,
               "gust_time_constant": 2.0, "physics_rate_hz": 1000.0}
+VEHICLE_DEFAULT = {"drag_linear": "drag_linear_n_per_m_s", "drag_rotational": "drag_rotational_nm_per_rad_s"}
 
 
 @dataclass(frozen=True)
@@ -143,10 +146,13 @@ def parse_range(path, key: str, value: Any) -> tuple[float, float]:
 
 
 def sim_centre(cfg) -> dict[str, float]:
-    """The [sim] values the sweep centres on (defaults where the file has none)."""
+    """The [sim] values the sweep centres on (sim_bridge's defaults where the file has none: the
+    vehicle's drag unless [sim] overrides it)."""
     raw = cfg.raw.get("sim") or {}
     out = {}
     for k, default in SIM_CENTRE.items():
+        if default is None:
+            default = getattr(cfg.vehicle, VEHICLE_DEFAULT[k])
         v = raw.get(k, default)
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
             raise ConfigError(cfg.path, f"sim.{k}", f"must be a finite number >= 0, got {v!r}")

@@ -167,3 +167,21 @@ def test_trials_that_cannot_hover_are_reported_not_a_crash(tmp_path):
     assert r.success_fraction == 0.0
     from offboard.robust import CANNOT_HOVER
     assert np.all(r.failure == CANNOT_HOVER)
+
+
+def test_the_sweep_centres_where_the_simulator_flies():
+    # sim-bridge flies the vehicle's drag where [sim] has none (sih_quadx: SIH's drag is the
+    # vehicle's); the sweep centred on zero drag there. Every other centre default is the
+    # simulator's own (offboard keeps a copy, as it does not import sim_bridge).
+    from offboard.config import load_config, table_schema
+    from offboard.robust import SIM_CENTRE, sim_centre
+    from sim_bridge.sim_config import SimConfig, parse_sim_table, plant_params
+    cfg = load_config(CONFIGS / "sih_quadx.toml")
+    assert "drag_linear" not in cfg.raw["sim"] and cfg.vehicle.drag_linear_n_per_m_s > 0
+    centre = sim_centre(cfg)
+    plant = plant_params(cfg.vehicle, parse_sim_table(cfg.path, cfg.raw["sim"]))
+    assert centre["drag_linear"] == plant.drag_linear_n_per_m_s == cfg.vehicle.drag_linear_n_per_m_s
+    assert centre["drag_rotational"] == plant.drag_rotational_nm_per_rad_s
+    sim_keys = table_schema(SimConfig)
+    for key, default in SIM_CENTRE.items():
+        assert sim_keys[key].default == default, key
