@@ -29,6 +29,7 @@ The vehicle's linear drag (``drag_linear``, ``drag_rotational``) is part of ever
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -279,12 +280,12 @@ class LinearModel:
         """The states K acts on: the model's, then its integrators."""
         return self.states + self.integrators
 
-    @property
+    @functools.cached_property
     def continuous(self) -> tuple[np.ndarray, np.ndarray]:
         """A, B over :attr:`design_states` (the integrators appended), continuous time."""
         return augment_integral(self.A, self.B, self.states) if self.integrators else (self.A, self.B)
 
-    @property
+    @functools.cached_property
     def as_designed(self) -> tuple[np.ndarray, np.ndarray]:
         """A, B over :attr:`design_states` in the design's time: zero-order hold at dt_s for a
         discrete design, else :attr:`continuous`."""
