@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 
 from ..config import ConfigError, load_config
+from ..state import MODES
+from ..trajectory import TRAJECTORY_NAMES
 
 EXAMPLES = """\
 examples:
@@ -42,13 +44,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "it does not, and how much margin there is.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", required=True, metavar="FILE", help="vehicle file (TOML)")
-    p.add_argument("--mode", choices=("thrust-torque", "rates", "attitude"),
+    p.add_argument("--mode", choices=MODES,
                    help="output mode (default: the file's flight.mode); rates and attitude fly the "
                         "simulated flight stack's inner loops")
     p.add_argument("--trials", type=int, metavar="N", help="number of vehicles (default: robust.trials, 1000)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--trajectory", metavar="NAME|FILE",
-                   help="hover, circle, figure8 or a waypoint file (default: flight.trajectory)")
+                   help=f"{', '.join(TRAJECTORY_NAMES)} or a waypoint file (default: flight.trajectory)")
     p.add_argument("--range", action="append", default=[], metavar="KEY=LO:HI",
                    help="range of one factor (see below); KEY=VALUE fixes it; repeatable")
     p.add_argument("--when2fail", action="append", default=[], metavar="PARAM",

@@ -9,9 +9,10 @@ import sys
 import time
 from pathlib import Path
 
-from ..config import MAX_RATE_HZ, MIN_RATE_HZ, Config, ConfigError, load_config
+from ..config import DESIGN_FOR_MODE, MAX_RATE_HZ, MIN_RATE_HZ, Config, ConfigError, load_config
 from ..envelope import FlightConfig
 from ..state import MODES
+from ..trajectory import TRAJECTORY_NAMES
 
 DESCRIPTION = """\
 Connect to a vehicle (PX4 SITL, sim-bridge, a real flight controller), stream the state-feedback
@@ -75,12 +76,13 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    "+ thrust (what current PX4 takes), attitude = SET_ATTITUDE_TARGET quaternion + thrust")
     p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink",
                    help="MAVLink backend (default pymavlink)")
-    p.add_argument("--trajectory", help="hover | circle | figure8 | waypoint FILE (.toml or .csv) "
+    p.add_argument("--trajectory", help=f"{' | '.join(TRAJECTORY_NAMES)} | waypoint FILE (.toml or .csv) "
                    "(default: [flight] trajectory)")
     p.add_argument("--waypoints", metavar="N,E,ALT[,HOLD];...",
                    help="fly these waypoints instead of --trajectory: metres north, east and above the "
                    "start point (and seconds to hold), ';' between points, e.g. '2,0,2;2,2,2,1;0,0,2'")
-    p.add_argument("--rate-hz", type=float, help="control loop rate, 1..1000 Hz (default: [controller] rate_hz)")
+    p.add_argument("--rate-hz", type=float, help=f"control loop rate, {MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz "
+                   "(default: [controller] rate_hz)")
     p.add_argument("--sync", choices=("timer", "state"), default="timer",
                    help="timer: fixed-rate loop on the monotonic clock (default); state: one step per fresh "
                    "state (use it against a simulator in lockstep or faster than real time)")
@@ -136,10 +138,10 @@ def register(subparsers) -> None:
 def pick_design_kind(cfg: Config, mode: str) -> str:
     """The design a mode flies: rates -> rates, attitude -> attitude, thrust-torque -> the
     config's wrench design (lqi when the config names a reduced one)."""
-    if mode in ("rates", "attitude"):
-        return mode
+    if mode != "thrust-torque":
+        return DESIGN_FOR_MODE[mode][0]
     kind = cfg.controller.design
-    return kind if kind in ("poles", "lqr", "dlqr", "lqi") else "lqi"
+    return kind if kind in DESIGN_FOR_MODE[mode] else "lqi"
 
 
 @dataclasses.dataclass
@@ -203,7 +205,8 @@ def setup_flight(args) -> FlightSetup:
         from ..trajectory import INLINE_WAYPOINTS
         args.trajectory = INLINE_WAYPOINTS + waypoints
     trajectory = args.trajectory or fc.trajectory
-    check_trajectory(cfg, fc, trajectory, "--waypoints" if waypoints else "--trajectory")
+    check_trajectory(cfg, fc, trajectory, "--waypoints" if waypoints else "--trajectory" if args.trajectory
+                     else "flight.trajectory")
     return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller,
                        force_disarm=bool(getattr(args, "force_disarm", False)), gains=gains_in_use(cfg, design))
 
@@ -211,7 +214,8 @@ def setup_flight(args) -> FlightSetup:
 def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str = "--trajectory") -> None:
     """Build the trajectory once from a start at the origin so a bad name, file or option, or a
     path that leaves the geofence, the altitude band or max_speed_m_s, is a ConfigError before
-    anything connects (the flight checks again from where the vehicle really is)."""
+    anything connects (the flight checks again from where the vehicle really is). ``flag``: where
+    the trajectory came from (the flag, or flight.trajectory), named in the error with the file."""
     import numpy as np
 
     from ..envelope import Home, trajectory_outside
@@ -219,7 +223,7 @@ def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str =
     try:
         trajectory_kind(trajectory)
     except ValueError as e:
-        raise ConfigError(cfg.path, flag if trajectory != fc.trajectory else "flight.trajectory", str(e)) from None
+        raise ConfigError(cfg.path, flag, str(e)) from None
     try:
         traj = load_trajectory(trajectory, (0.0, 0.0, 0.0), fc.takeoff_altitude_m, **fc.options_for(trajectory))
     except ValueError as e:
@@ -229,8 +233,7 @@ def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str =
         print(f"offboard: WARNING: {cfg.path}: flight.check_path_before_arming = false: flying {trajectory} "
               f"although {why}; the in-flight envelope will stop it", file=sys.stderr)
     elif why:
-        raise ConfigError(cfg.path, flag if trajectory != fc.trajectory else "flight.trajectory",
-                          f"{trajectory}: {why}; nothing was armed")
+        raise ConfigError(cfg.path, flag, f"{trajectory}: {why}; nothing was armed")
 
 
 def check_connect(connect: str, baud: int = 57600, vehicle_address: tuple[str, int] | None = None) -> None:
