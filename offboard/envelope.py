@@ -110,6 +110,12 @@ class Home:
     """Where the flight started: the box and the altitude band are relative to it."""
 
     position_ned_m: np.ndarray
+    # The same as plain floats, for the per-step check (check_envelope).
+    ned_m: tuple[float, float, float] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        n, e, d = (float(x) for x in self.position_ned_m)
+        object.__setattr__(self, "ned_m", (n, e, d))
 
 
 def tilt_from_quat(q: np.ndarray) -> float:
@@ -125,14 +131,19 @@ def check_envelope(fc: FlightConfig, home: Home, position_ned_m: np.ndarray,
 
     The lower altitude bound applies only while ``check_min_altitude`` (on the trajectory, not
     during take-off and landing)."""
+    # Plain floats: this runs once per step (after the setpoint left), and for every sample of the
+    # pre-flight check, where numpy's per-call cost on 3-vectors was all of it.
     tilt = math.degrees(tilt_from_quat(attitude_quat))
     if tilt > fc.max_tilt_deg:
         return f"tilt {tilt:.1f} deg exceeds max_tilt_deg {fc.max_tilt_deg:g}"
-    speed = float(np.linalg.norm(velocity_ned_m_s))
+    vn, ve, vd = velocity_ned_m_s
+    speed = math.sqrt(vn * vn + ve * ve + vd * vd)
     if speed > fc.max_speed_m_s:
         return f"speed {speed:.2f} m/s exceeds max_speed_m_s {fc.max_speed_m_s:g}"
-    rel = np.asarray(position_ned_m, dtype=float) - home.position_ned_m
-    alt = -float(rel[2])
+    hn, he, hd = home.ned_m
+    n, e, d = position_ned_m
+    rel = (float(n) - hn, float(e) - he, float(d) - hd)
+    alt = -rel[2]
     lo, hi = fc.altitude_band_m
     if alt > hi or (check_min_altitude and alt < lo):
         return f"altitude {alt:.2f} m outside altitude_band_m [{lo:g}, {hi:g}]"
