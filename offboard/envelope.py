@@ -8,7 +8,7 @@ None. Positions are local NED (m); altitude is height above the take-off point (
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
