@@ -40,11 +40,12 @@ def quick_config(directory: Path, base: str = "x500", controller: dict | None = 
     simulated vehicle 5 % heavier than the design model with a little estimate noise."""
     doc = tomlkit.parse((REPO / "configs" / f"{base}.toml").read_text(encoding="utf-8"))
     f = doc["flight"]
-    # state_max_age_s: several real-time flights run at once on a shared 2-core test machine and
-    # a process can stall for 250 ms (seen: "no fresh state for 252 ms" during take-off); 0.5 s
-    # keeps the stale-state failsafe meaningful (the cut tests cut for seconds) without flaking.
+    # state_max_age_s: several flights run at once on a shared 2-core test machine and a process
+    # can wait for a core for a quarter second or more (seen: "no fresh state for 252 ms" during
+    # take-off; 524 ms in a lockstep flight while the machine compiled beside the suite); 1 s
+    # keeps the stale-state failsafe meaningful (the cut tests cut for 3 s and more) without flaking.
     quick = {"takeoff_altitude_m": 1.0, "settle_s": 0.5, "pre_stream_s": 0.3, "land_speed_m_s": 1.0,
-             "takeoff_speed_m_s": 1.0, "state_max_age_s": 0.5}
+             "takeoff_speed_m_s": 1.0, "state_max_age_s": 1.0}
     quick.update(flight)
     for k, v in quick.items():
         f[k] = v

@@ -50,11 +50,14 @@ def test_mavsdk_link_flies_the_protocol_and_keeps_its_resends_off_the_wire(pair)
     assert link.arm(True).ok and vehicle.armed
     assert link.set_mode(OFFBOARD).ok and vehicle.mode == OFFBOARD
 
-    # Stall the controller for 0.6 s: MAVSDK would re-send the last setpoint about 12 times.
+    # Stall the controller for 0.6 s (the stall is the stimulus): MAVSDK would re-send the last
+    # setpoint about 12 times.
     before = len(vehicle.of_type("SET_ATTITUDE_TARGET"))
     time.sleep(0.6)
     assert wait_for(lambda: link.counters.backend_resends_suppressed >= 5)
-    time.sleep(0.05)
+    # Two more re-sends tried and kept back after that: any that had got out has reached the vehicle.
+    k = link.counters.backend_resends_suppressed
+    assert wait_for(lambda: link.counters.backend_resends_suppressed >= k + 2)
     assert len(vehicle.of_type("SET_ATTITUDE_TARGET")) == before
     sent = link.counters.setpoints_sent
     assert len(vehicle.of_type("SET_ATTITUDE_TARGET")) <= sent
@@ -82,7 +85,7 @@ def test_mavsdk_link_flies_the_protocol_and_keeps_its_resends_off_the_wire(pair)
         link.send_setpoint(RatesSetpoint(math.nan, 0, 0, 0), 500)
     link.stop_setpoints()
     n = len(vehicle.received)
-    time.sleep(0.3)
+    time.sleep(0.3)          # a window for setpoints that must not come (nothing to wait for)
     assert not any(x.get_type() in ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET")
                    for x in vehicle.received[n:])
     assert link.hold().ok and vehicle.mode.name == "AUTO.LOITER"

@@ -26,10 +26,15 @@ SHORT = {"figure8": "{ period_s = 6.0, length_m = 3.0, width_m = 1.5, ramp_s = 1
 
 
 def px4_config(tmp_path: Path, **flight) -> Path:
-    """configs/sih_quadx.toml with a 6 s figure-8, 0.5 s settles and ``flight`` keys replaced."""
+    """configs/sih_quadx.toml with a 6 s figure-8, 0.5 s settles, a 0.5 s state age bound and
+    ``flight`` keys replaced."""
     text = (ROOT / "configs" / "sih_quadx.toml").read_text()
     text = re.sub(r"^figure8 = .*$", f"figure8 = {SHORT['figure8']}", text, flags=re.M)
     flight.setdefault("settle_s", 0.5)
+    # PX4 SITL and the loop share two cores with the rest of the suite: the file's 0.1 s bound
+    # ended a real-time flight STALE_STATE (a sender that waited 111 ms for a core) under a
+    # compile load. These tests are about PX4's rules, not about our stale-state failsafe.
+    flight.setdefault("state_max_age_s", 0.5)
     for key, value in flight.items():
         text, n = re.subn(rf"^{key} = [^#\n]*", f"{key} = {json.dumps(value)}  ", text, flags=re.M)
         if n == 0:           # a key the file leaves at its default

@@ -3,6 +3,7 @@ and sim_bridge's prediction of it: the same flight on both, the track RMS agains
 within +-30 % (the [sim] table of the file is what makes sim_bridge behave like SIH)."""
 from __future__ import annotations
 
+import re
 import tempfile
 from pathlib import Path
 
@@ -12,21 +13,38 @@ import pytest
 from bench.px4_tracking import CONFIG, fly_sim_bridge, offboard_run, track_figures
 
 FLIGHTS = 2          # per side: one flight's RMS varies by about +-25 % run to run
+# Both real-time flights (PX4 SITL and sim_bridge) share two cores with the rest of the suite: a
+# sender waiting 111 ms for a core ended one flight STALE_STATE under the file's 0.1 s bound (seen
+# under a compile load). The test is about the tracking the two predict alike, not about that
+# failsafe (test_px4_flights and test_flight_sim test it), so both fly with a bound a busy machine
+# keeps; it changes no setpoint.
+LOADED_STATE_MAX_AGE_S = 0.5
+
+
+def loaded_machine_config(directory: Path) -> Path:
+    """CONFIG with ``state_max_age_s`` = LOADED_STATE_MAX_AGE_S, everything else as it is."""
+    text, n = re.subn(r"^state_max_age_s = [^#\n]*", f"state_max_age_s = {LOADED_STATE_MAX_AGE_S}  ",
+                      CONFIG.read_text(encoding="utf-8"), flags=re.M)
+    assert n == 1
+    path = directory / CONFIG.name
+    path.write_text(text, encoding="utf-8")
+    return path
 
 
 @pytest.mark.timeout(400)
 @pytest.mark.parametrize("mode", ["rates"])
-def test_sim_bridge_predicts_px4_tracking(px4_sitl_factory, mode):
+def test_sim_bridge_predicts_px4_tracking(px4_sitl_factory, mode, tmp_path):
+    config = loaded_machine_config(tmp_path)
     px4, sim = [], []
     for i in range(FLIGHTS):
         sitl = px4_sitl_factory()
         with tempfile.TemporaryDirectory() as tmp:
-            res, track = offboard_run(mode, CONFIG, sitl.connection, Path(tmp) / "log")
+            res, track = offboard_run(mode, config, sitl.connection, Path(tmp) / "log")
         sitl.stop()
         fig = track_figures(res, track)
         assert fig["ok"], fig
         px4.append(fig["estimate"]["rms_m"])
-        s = fly_sim_bridge(mode, {}, CONFIG, seed=i)     # after PX4's: a second real-time flight would load it
+        s = fly_sim_bridge(mode, {}, config, seed=i)     # after PX4's: a second real-time flight would load it
         assert s["ok"], s
         sim.append(s["estimate"]["rms_m"])
     ratio = float(np.mean(sim) / np.mean(px4))

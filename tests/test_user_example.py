@@ -8,9 +8,14 @@ import pytest
 import offboard
 
 
-# state_max_age_s 0.5: a busy test machine can stall a process for a tenth of a second
+# state_max_age_s 2 s: the simulator is in lockstep, so it waits for our setpoint and a stale
+# state only means a process waited for a core; on a busy 2-core machine that was seen to take
+# 524 ms (a 0.5 s bound failed the flight STALE_STATE).
+LOCKSTEP_STATE_MAX_AGE_S = 2.0
+
+
 @pytest.mark.sim_vehicle(lockstep=True, sim={"mass_scale": 1.1, "estimator_settle": 0.3},
-                         flight={"state_max_age_s": 0.5})
+                         flight={"state_max_age_s": LOCKSTEP_STATE_MAX_AGE_S})
 def test_hover_holds_altitude(sim_vehicle, tmp_path):
     result = offboard.fly(sim_vehicle.vehicle_file, sim_vehicle.connection, mode="rates",
                           trajectory="hover", sync=sim_vehicle.sync, log_dir=tmp_path / "log")
@@ -23,7 +28,8 @@ def test_hover_holds_altitude(sim_vehicle, tmp_path):
 
 
 def test_waypoints_from_the_api_are_flown(sim_vehicle_factory, tmp_path):
-    sim = sim_vehicle_factory(lockstep=True, sim={"estimator_settle": 0.3}, flight={"state_max_age_s": 0.5})
+    sim = sim_vehicle_factory(lockstep=True, sim={"estimator_settle": 0.3},
+                              flight={"state_max_age_s": LOCKSTEP_STATE_MAX_AGE_S})
     square = [(1.0, 0.0, 2.0), (1.0, 1.0, 2.0, 0.5), (0.0, 0.0, 2.0)]
     result = offboard.fly(sim.vehicle_file, sim.connection, mode="rates", waypoints=square,
                           sync=sim.sync, log_dir=tmp_path / "log", echo=lambda line: None)
