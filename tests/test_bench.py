@@ -12,7 +12,13 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def smoke(name: str, tmp_path: Path, *extra: str, timeout_s: float = 90.0) -> dict:
+# Time limits are hang guards, not speed checks: a smoke run that takes 45 s on a quiet 2-core
+# machine took over 60 s with a compile and the rest of the suite beside it.
+SMOKE_TIMEOUT_S = 170.0
+HANG_GUARD_S = 180
+
+
+def smoke(name: str, tmp_path: Path, *extra: str, timeout_s: float = SMOKE_TIMEOUT_S) -> dict:
     out = tmp_path / f"{name}.json"
     run = subprocess.run([sys.executable, "-m", f"bench.{name}", "--smoke", "--out", str(out), *extra],
                          cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
@@ -30,7 +36,7 @@ def finite_positive(x) -> bool:
     return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(HANG_GUARD_S)
 def test_loop_latency_smoke(tmp_path):
     png = tmp_path / "latency.png"
     doc = smoke("loop_latency", tmp_path, "--plot", str(png))
@@ -50,7 +56,7 @@ def test_loop_latency_smoke(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(HANG_GUARD_S)
 def test_loop_steadiness_smoke(tmp_path):
     doc = smoke("loop_steadiness", tmp_path)
     assert doc["duration_s"] == 2.0 and doc["rate_hz"] == 1000.0
@@ -61,7 +67,7 @@ def test_loop_steadiness_smoke(tmp_path):
     assert doc["flight_timing"]["steps"] > 0
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(HANG_GUARD_S)
 def test_sim_speed_smoke(tmp_path):
     doc = smoke("sim_speed", tmp_path)
     assert finite_positive(doc["plant_steps_per_s"]["p50"])
@@ -71,7 +77,7 @@ def test_sim_speed_smoke(tmp_path):
     assert finite_positive(doc["lockstep"]["realtime_factor_in_air"]["p50"])
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(HANG_GUARD_S)
 def test_closed_loop_smoke(tmp_path):
     doc = smoke("closed_loop", tmp_path)
     assert finite_positive(doc["ratio"]["p50"])
@@ -83,7 +89,7 @@ def test_closed_loop_smoke(tmp_path):
     assert len(a) == len(b) == 12
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(HANG_GUARD_S)
 def test_design_speed_smoke(tmp_path):
     doc = smoke("design_speed", tmp_path)
     kinds = [r["design"] for r in doc["rows"]]

@@ -35,7 +35,10 @@ def routed(tmp_path):
     made = []
 
     def start(lockstep: bool):
-        cfg = quick_config(tmp_path)
+        # In lockstep the vehicle waits for our setpoint: a stale state only means that one of
+        # three processes (simulator, MAVProxy, offboard) waited for a core; a 1 s bound was
+        # seen to break on a busy machine (1014 ms).
+        cfg = quick_config(tmp_path, state_max_age_s=2.0) if lockstep else quick_config(tmp_path)
         vehicle_port, offboard_port = free_udp_port(), free_udp_port()
         sim = Sim(cfg, vehicle_port, lockstep=lockstep, log_path=tmp_path / "sim.log")
         made.append(sim)

@@ -16,6 +16,12 @@ def test_heartbeat_is_recognised_from_the_header():
     assert _is_heartbeat(hb) and not _is_heartbeat(att) and not _is_heartbeat(b"\xfd\x00")
 
 
+# A bound for a busy machine (over as soon as offboard arms in OFFBOARD): its start-up, its 3 s
+# wait for AUTOPILOT_VERSION (this vehicle only acknowledges the request) and the pre-stream took
+# over 20 s with a compile and the rest of the suite beside it.
+ENGAGE_WITHIN_NS = 60e9
+
+
 def test_a_vehicle_streaming_at_1khz_before_we_connect_is_found(tmp_path):
     """Its state stream must not use up the admission budget its 1 Hz HEARTBEAT needs."""
     port = free_udp_port()
@@ -24,7 +30,7 @@ def test_a_vehicle_streaming_at_1khz_before_we_connect_is_found(tmp_path):
     try:
         vehicle = BenchVehicle(port, 1000.0, stream_after_peer=False)
         t0 = time.perf_counter_ns()
-        vehicle.run(lambda rec, now: rec.engaged_t_ns is not None or now - t0 > 20e9 or proc.poll() is not None)
+        vehicle.run(lambda rec, now: rec.engaged_t_ns is not None or now - t0 > ENGAGE_WITHIN_NS or proc.poll() is not None)
         assert vehicle.rec.engaged_t_ns is not None, f"offboard never engaged (exit {proc.poll()})"
     finally:
         proc.kill()

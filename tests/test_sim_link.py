@@ -236,9 +236,9 @@ def test_params_mission_timesync_ping(idle_sim):
     c = idle_sim[0].client
     c.mav.param_request_list_send(1, 1)
     names = set()
-    end = time.monotonic() + 3
-    while time.monotonic() < end and "COM_OF_LOSS_T" not in names or "COM_OBL_RC_ACT" not in names:
-        m = c.wait("PARAM_VALUE", timeout_s=1.0)
+    end = time.monotonic() + 15.0          # bounds for a busy machine: over once both are in
+    while time.monotonic() < end and not {"COM_OF_LOSS_T", "COM_OBL_RC_ACT"} <= names:
+        m = c.wait("PARAM_VALUE", timeout_s=5.0)
         if m is None:
             break
         names.add(m.param_id)

@@ -22,6 +22,10 @@ from waiting import until
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# Each wait ends once its condition holds; the bound is for a busy 2-core machine, where MAVSDK's
+# telemetry and the simulator both wait for a core.
+MODE_WAIT_S = 15.0
+
 
 @pytest.fixture
 def sim_on_port(tmp_path):
@@ -67,10 +71,10 @@ def test_mavsdk_flies_offboard_on_attitude_rates(sim_on_port):
         assert tel.flight_mode() == FlightMode.HOLD and not tel.armed()
 
         act.arm()
-        assert until(tel.armed, 3.0, every_s=0.05)
+        assert until(tel.armed, MODE_WAIT_S, every_s=0.05)
         off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.68))
         off.start()
-        assert until(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 3.0, every_s=0.05)
+        assert until(lambda: tel.flight_mode() == FlightMode.OFFBOARD, MODE_WAIT_S, every_s=0.05)
         assert until(lambda: tel.position().relative_altitude_m > 2.0, 10.0, every_s=0.05), tel.position()
         assert tel.in_air()
         att = tel.attitude_euler()
@@ -78,11 +82,11 @@ def test_mavsdk_flies_offboard_on_attitude_rates(sim_on_port):
 
         off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.61))
         off.stop()
-        assert until(lambda: tel.flight_mode() == FlightMode.HOLD, 3.0, every_s=0.05)
+        assert until(lambda: tel.flight_mode() == FlightMode.HOLD, MODE_WAIT_S, every_s=0.05)
         height = tel.position().relative_altitude_m
         act.land()
-        assert until(lambda: tel.flight_mode() == FlightMode.LAND, 3.0, every_s=0.05)
-        assert until(lambda: not tel.armed(), 5.0 + height / 1.5, every_s=0.05), tel.position()
+        assert until(lambda: tel.flight_mode() == FlightMode.LAND, MODE_WAIT_S, every_s=0.05)
+        assert until(lambda: not tel.armed(), MODE_WAIT_S + height / 1.5, every_s=0.05), tel.position()
         assert not tel.in_air()
         assert math.isclose(tel.position().relative_altitude_m, 0.0, abs_tol=0.01)
     finally:

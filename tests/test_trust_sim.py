@@ -144,11 +144,17 @@ def test_offboard_stream_belongs_to_its_first_sender(start_sim):
             intruder.rates_setpoint(0.0)
             intruder.read_once()
 
-        assert stream_until(c, hold_under_attack, "LOCAL_POSITION_NED", lambda m: m.z < -2.5, 10.0) is not None
-        st, end = None, time.monotonic() + 5.0
+        up = stream_until(c, hold_under_attack, "LOCAL_POSITION_NED", lambda m: m.z < -2.5, 10.0)
+        assert up is not None
+        # A status line of the vehicle after it was up there (its simulated time, not the order
+        # in which lines arrive), with the intruder refused meanwhile: the intruder's setpoints
+        # also went out during the climb, so an earlier line would show the climb, not the hold
+        # (seen at -1.14 m on a busy machine).
+        up_s = up.time_boot_ms / 1000.0
+        st, end = None, time.monotonic() + 15.0
         while st is None and time.monotonic() < end:
             stream(c, hold_under_attack, 0.05)
-            st = next((s for s in sim.status if s["refused"]["wrong_peer"] >= 20), None)
+            st = next((s for s in sim.status if s["t_sim_s"] >= up_s and s["refused"]["wrong_peer"] >= 20), None)
         assert st is not None and st["mode"] == "OFFBOARD" and st["armed"]
         assert st["position_ned_m"][2] < -2.0
         print("\noffboard-owner refused:", json.dumps(st["refused"]))

@@ -27,6 +27,8 @@ from waiting import until
 
 SOAK_SIM_S = float(os.environ.get("SOAK_SECONDS", "120"))
 STEP_MS = 50                # a 20 Hz position-setpoint stream
+RESEND_FIRST_S = 0.01       # wall time to wait for a step's state before sending the setpoint again
+RESEND_LAST_S = 0.5         # the longest such wait after several in a row
 CYCLE_S = 30.0              # the fault schedule repeats every CYCLE_S of simulated time
 WARM_S = 10.0               # memory and files are measured from here on
 
@@ -70,15 +72,36 @@ STEP_STATE = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATTITUDE")
 
 
 def wait_step(c: MavClient, after_ms: int, timeout_s: float):
-    """The first state message of a step after ``after_ms``. Any of the step's messages will do:
-    on a signed link a reordered one is refused as a replay (MAVLink signing wants timestamps
-    to grow), so with jitter some of the four are lost."""
+    """The newest state message of a step after ``after_ms``, with all that was already queued
+    read. Any of the step's messages will do: on a signed link a reordered one is refused as a
+    replay (MAVLink signing wants timestamps to grow), so with jitter some of the four are lost.
+
+    The newest, not the first: each setpoint is a lockstep step, so a setpoint sent again while
+    the simulator waited for a core makes one more step and one more state. Taking these one by
+    one, a setpoint each, would keep the extra steps in flight for good, and the vehicle would
+    follow targets that many steps old (2 m behind on the circle, seen on a busy machine)."""
     end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        for m in c.read_once():
-            if m.get_type() in STEP_STATE and m.time_boot_ms > after_ms:
-                return m
-    return None
+    newest = None
+    while newest is None and time.monotonic() < end:
+        newest = _newest_step(c.read_once(), after_ms, None)
+    if newest is None:
+        return None
+    wait_s = c.sock.gettimeout()
+    c.sock.setblocking(False)
+    try:
+        while msgs := c.read_once():
+            newest = _newest_step(msgs, after_ms, newest)
+    finally:
+        c.sock.settimeout(wait_s)
+    return newest
+
+
+def _newest_step(msgs: list, after_ms: int, newest):
+    for m in msgs:
+        if m.get_type() in STEP_STATE and m.time_boot_ms > after_ms and (
+                newest is None or m.time_boot_ms > newest.time_boot_ms):
+            newest = m
+    return newest
 
 
 def test_soak_lockstep_with_periodic_faults(tmp_path):
@@ -107,6 +130,7 @@ def test_soak_lockstep_with_periodic_faults(tmp_path):
         kind, start = None, None
         wall0 = time.monotonic()
         t_s = 0.0
+        patience_s = RESEND_FIRST_S
         while t_s < SOAK_SIM_S:
             k = faults_at(t_s)
             if k != kind:
@@ -114,10 +138,16 @@ def test_soak_lockstep_with_periodic_faults(tmp_path):
                 kind = k
             c.position_setpoint(*target_ned(t_s))
             sent += 1
-            m = wait_step(c, last_ms, 0.01)
+            m = wait_step(c, last_ms, patience_s)
             if m is None:
-                resent += 1                 # the setpoint or its state was lost: send again
+                # The setpoint or its state was lost, or the simulator waits for a core: send
+                # again. Each setpoint is a lockstep step holding this target, so re-sends piled
+                # up behind a slow simulator would fly it ahead of its targets (2.5 m seen on a
+                # busy machine with a fixed 10 ms): wait twice as long before each further one.
+                resent += 1
+                patience_s = min(2 * patience_s, RESEND_LAST_S)
                 continue
+            patience_s = RESEND_FIRST_S
             last_ms, t_s = m.time_boot_ms, m.time_boot_ms / 1000.0
             lp = c.last.get("LOCAL_POSITION_NED")
             if t_s > 8.0 and kind == "clean" and lp is not None:
