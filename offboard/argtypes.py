@@ -3,6 +3,7 @@ what is wrong, exit 2, from argparse itself."""
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import math
 
 
@@ -27,6 +28,11 @@ def vehicle_address(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(f"not HOST:PORT: {text!r} (e.g. 127.0.0.1:14580)")
     if not port.isdigit() or not 1 <= int(port) <= 65535:
         raise argparse.ArgumentTypeError(f"{text!r}: port {port!r} is not a number in 1..65535")
+    if all(c.isdigit() or c == "." for c in host):     # an address, not a name: no lookup
+        try:
+            return str(ipaddress.IPv4Address(host)), int(port)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: {host!r} is not an IPv4 address") from None
     try:
         ip = socket.gethostbyname(host)
     except (OSError, UnicodeError):

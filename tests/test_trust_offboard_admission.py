@@ -304,13 +304,20 @@ def test_sim_bridge_and_a_hostile_sender_claiming_system_1_fly_only_once_the_veh
 
 
 def test_a_malformed_vehicle_address_is_one_line_and_exit_2(tmp_path):
-    for bad, says in (("127.0.0.1", "not HOST:PORT"), ("127.0.0.1:0", "port '0'"),
-                      ("nohost.invalid:14580", "cannot resolve host")):
-        p = subprocess.run([sys.executable, "-m", "offboard", "run", "--config", str(REPO / "configs" / "x500.toml"),
-                            "--vehicle-address", bad], capture_output=True, text=True, cwd=REPO, timeout=120)
-        last = p.stderr.strip().splitlines()[-1]
-        assert p.returncode == 2 and "--vehicle-address" in last and says in last, p.stderr
-        assert "Traceback" not in p.stderr
+    import argparse
+
+    from offboard.argtypes import vehicle_address
+    assert vehicle_address("127.0.0.1:14580") == ("127.0.0.1", 14580)
+    assert vehicle_address("localhost:14580") == ("127.0.0.1", 14580)     # compared with where datagrams come from
+    for bad, says in (("127.0.0.1", "not HOST:PORT"), ("127.0.0.1:0", "port '0'"), (":14580", "not HOST:PORT"),
+                      ("999.0.0.1:14580", "not an IPv4 address")):
+        with pytest.raises(argparse.ArgumentTypeError, match=says):
+            vehicle_address(bad)
+    p = subprocess.run([sys.executable, "-m", "offboard", "run", "--config", str(REPO / "configs" / "x500.toml"),
+                        "--vehicle-address", "127.0.0.1:99999"], capture_output=True, text=True, cwd=REPO, timeout=120)
+    last = p.stderr.strip().splitlines()[-1]
+    assert p.returncode == 2 and "--vehicle-address" in last and "port '99999'" in last, p.stderr
+    assert "Traceback" not in p.stderr
     p = subprocess.run([sys.executable, "-m", "offboard", "run", "--config", str(REPO / "configs" / "x500.toml"),
                         "--connect", "tcp:127.0.0.1:5760", "--vehicle-address", "127.0.0.1:14580"],
                        capture_output=True, text=True, cwd=REPO, timeout=120)
