@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import warnings
+
+import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -72,13 +75,16 @@ def test_a_handler_bug_is_said_and_not_counted_as_nan_input():
         vehicle.close()
 
 
-def test_a_fast_path_bug_is_said_and_not_counted_as_garbage():
+@pytest.mark.parametrize("error", [TypeError, struct.error])
+def test_a_fast_path_bug_is_said_and_not_counted_as_garbage(error):
+    """A decoder that raises (even struct.error, which garbage would raise inside pymavlink) is
+    our bug: said and counted as internal, never as a bad frame."""
     notices: list[str] = []
     link, vehicle = _linked(notices)
     tr = link.transport
 
     def broken_decoder(frame):
-        raise TypeError("a decoder bug")
+        raise error("a decoder bug")
 
     decoder, key, handler = tr.receiver._fast[fastpath.MSG_ID_LOCAL_POSITION_NED]
     tr.receiver._fast[fastpath.MSG_ID_LOCAL_POSITION_NED] = (broken_decoder, key, handler)
@@ -87,7 +93,8 @@ def test_a_fast_path_bug_is_said_and_not_counted_as_garbage():
         vehicle.state()
         assert until(lambda: tr.counters.internal_errors >= 1, 10.0), tr.counters
         assert tr.counters.rx_bad == bad_before
-        assert any("receive path" in n and "TypeError: a decoder bug" in n for n in notices), notices
+        assert any("LOCAL_POSITION_NED decoder" in n and f"{error.__name__}: a decoder bug" in n
+                   for n in notices), notices
         vehicle.heartbeat()                                  # and the receive thread went on
         n_hb = tr.counters.by_type.get("rx.HEARTBEAT", 0)
         vehicle.heartbeat()

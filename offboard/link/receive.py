@@ -254,7 +254,11 @@ class Receiver:
         if adm is not None and framer.addr != adm.vehicle:
             return False       # not (yet) from the address taken for the vehicle: admission's
         decoder, key, handler = entry
-        decoded = decoder(data)
+        try:
+            decoded = decoder(data)       # None for a frame it refuses (length, CRC): garbage
+        except Exception as e:  # a decoder that raises is a bug of ours, not bad input
+            self._internal_error(f"the {key[3:]} decoder", e)
+            return True
         if decoded is None:
             return False
         t_wall = time.time()
