@@ -101,3 +101,25 @@ def test_the_alarm_learns_how_late_sleeps_return_and_rings_that_much_earlier():
     c.woke(1.0, 0.9)                                    # early (never): counts as on time
     c.woke(1.0, 2.0)                                    # a descheduled second: bounded
     assert 0.0 <= c.wake_late_s <= 300e-6
+
+
+def test_a_late_wake_does_not_put_the_next_window_late():
+    """The loop takes a state when it wakes, which may be late; the clock keeps the stream's own
+    grid (the lower envelope), so the next window opens where the next state will really arrive."""
+    c = ArrivalClock()
+    for k in range(50):                                 # 1 kHz, every other state taken 150 µs late
+        c.observe(k * 0.001 + (150e-6 if k % 2 else 0.0))
+    assert c.period_s == pytest.approx(0.001, rel=0.02)
+    # Within the default window of the true 50 ms (taking the last state's time as the grid would
+    # say 50.15 ms: outside it).
+    assert c.next_s() == pytest.approx(0.050, abs=60e-6)
+    c.observe(0.050 + 150e-6)                           # late once more: the prediction moves only a little
+    assert c.next_s() == pytest.approx(0.051, abs=60e-6)
+
+
+def test_a_lost_state_counts_as_two_periods():
+    c = ArrivalClock()
+    for t in (0.000, 0.001, 0.002, 0.004, 0.005):       # the one at 3 ms never came
+        c.observe(t)
+    assert c.period_s == pytest.approx(0.001, rel=1e-6)
+    assert c.next_s() == pytest.approx(0.006)

@@ -17,6 +17,8 @@ import os
 # stream's period, and do not move the estimate.
 MAX_STREAM_PERIOD_S = 0.1
 PERIOD_SMOOTHING = 0.05
+# How far a state taken later than predicted moves the prediction (ArrivalClock.observe).
+LATE_SMOOTHING = 0.05
 # The default wait's poll window (s): from this long before a state is due until this long
 # after. At 1 kHz that is about a fifth of a core (2 x 100 µs a period, less when states come
 # on time), and it takes the wake-up off the path of every state that comes within it.
@@ -40,29 +42,43 @@ _sched_yield = getattr(os, "sched_yield", lambda: None)
 class ArrivalClock:
     """When the next state should arrive, from when the last ones did.
 
-    The stream's period is a running average of the intervals between fresh states. Before two
-    states have come, the next is due at once (``-inf``). ``wake_late_s`` is how late a timed
-    sleep of this process returns (learnt by :meth:`woke`), so a wait can set its alarm that
-    much earlier.
+    What is observed is when the loop *took* each state: the arrival plus however late the loop
+    woke for it. So the clock keeps the lower envelope of those times on the stream's grid (a
+    state taken earlier than predicted moves the prediction to it at once; one taken later moves
+    it by ``LATE_SMOOTHING`` of the difference, enough to follow a drifting sender), and a wait
+    that woke late once does not put the next window late too. The period is a running average
+    of the intervals, a lost state's double interval counted as two. Before two states have
+    come, the next is due at once (``-inf``). ``wake_late_s`` is how late a timed sleep of this
+    process returns (learnt by :meth:`woke`), so a wait can set its alarm that much earlier.
     """
 
     def __init__(self) -> None:
         self.period_s: float | None = None
-        self.last_s: float | None = None
+        self.last_s: float | None = None      # when the last state was taken
+        self.due_s: float | None = None       # when the last state arrived (the lower envelope)
         self.wake_late_s = 0.0
 
     def observe(self, t_s: float) -> None:
-        """A fresh state arrived at ``t_s``."""
+        """A fresh state was taken at ``t_s``."""
         if self.last_s is not None:
             dt = t_s - self.last_s
             if 0.0 < dt < MAX_STREAM_PERIOD_S:
-                self.period_s = dt if self.period_s is None else self.period_s + PERIOD_SMOOTHING * (dt - self.period_s)
+                n = max(1, round(dt / self.period_s)) if self.period_s else 1
+                step = dt / n
+                self.period_s = step if self.period_s is None else self.period_s + PERIOD_SMOOTHING * (step - self.period_s)
         self.last_s = t_s
+        if self.due_s is None or self.period_s is None or not 0.0 < t_s - self.due_s < MAX_STREAM_PERIOD_S:
+            self.due_s = t_s                  # the first, or after a gap: start again from here
+            return
+        k = max(1, round((t_s - self.due_s) / self.period_s))
+        predicted = self.due_s + k * self.period_s
+        late = t_s - predicted
+        self.due_s = t_s if late < 0.0 else predicted + LATE_SMOOTHING * late
 
     def next_s(self) -> float:
-        if self.last_s is None or self.period_s is None:
+        if self.due_s is None or self.period_s is None:
             return -math.inf
-        return self.last_s + self.period_s
+        return self.due_s + self.period_s
 
     def polling(self, now_s: float, before_s: float, after_s: float | None = None) -> bool:
         """Whether a wait should poll at ``now_s``: from ``before_s`` before the next state is
