@@ -1,0 +1,97 @@
+"""The flight's phase sequence, step by step, on sim-bridge: each phase says what it says, in the
+order it says it (events.csv: the kinds and texts the console, the logs and the result carry).
+
+Numbers in the texts (heights, durations) vary from flight to flight and are written ``#``; the
+vehicle's own EVENT texts are its business and left out. Two endings are the vehicle's choice:
+it lands the last metre itself (AUTO.LAND) and may disarm before we ask.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import threading
+from pathlib import Path
+
+from offboard.flight import ExitReason, Flight
+from offboard.link import open_link
+from offboard.logs import FlightLog
+from test_flight_sim import Sim, fly, free_udp_port, quick_config, wait_phase
+
+UP_TO_TOUCHDOWN = [
+    ("connect", "vehicle system # component #, mode AUTO.LOITER, disarmed (link pymavlink)"),
+    ("events", "no event texts: the vehicle does not claim MAVLink FTP; its EVENTs are shown by id"),
+    ("phase", "prestream"),
+    ("phase", "arm"),
+    ("armed", "armed"),
+    ("phase", "offboard"),
+    ("mode", "in OFFBOARD, taking off"),
+    ("phase", "takeoff"),
+    ("phase", "track"),
+    ("track", "tracking hover (# s)"),
+    ("phase", "land"),
+    ("land", "landing"),
+    ("land", "handed the last # m to the vehicle's AUTO.LAND"),
+    ("touchdown", "touchdown (the vehicle's land detector)"),
+    ("phase", "touchdown"),
+]
+DISARMED_BY_ITSELF = [("disarmed", "landed; the vehicle disarmed by itself"), ("phase", "done")]
+DISARMED_WHEN_ASKED = [("phase", "disarm"), ("disarmed", "landed and disarmed"), ("phase", "done")]
+COMPLETE = [("exit", "COMPLETE (exit #): flight complete: landed and disarmed")]
+INTERRUPTED = [("stop", "INTERRUPTED during done: landed and disarmed after the interrupt"),
+               ("exit", "INTERRUPTED (exit #): interrupted (Ctrl-C / SIGTERM); landed and disarmed after the interrupt")]
+
+
+def events(log_dir: Path) -> list[tuple[str, str]]:
+    """(kind, text) of the flight's events, each number as ``#``, without the vehicle's own texts."""
+    with open(log_dir / "events.csv", newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    return [(r["kind"], re.sub(r"-?\d+(\.\d+)?", "#", r["message"])) for r in rows if r["kind"] not in ("vehicle", "result")]
+
+
+def endings(middle: list[tuple[str, str]], last: list[tuple[str, str]]) -> list[list[tuple[str, str]]]:
+    return [middle + DISARMED_BY_ITSELF + last, middle + DISARMED_WHEN_ASKED + last]
+
+
+def test_each_phase_says_the_same_on_a_whole_flight(tmp_path):
+    cfg = quick_config(tmp_path)
+    port = free_udp_port()
+    sim = Sim(cfg, port, log_path=tmp_path / "sim.log")
+    try:
+        r = fly(cfg, port, tmp_path / "log", mode="rates", trajectory="hover")
+    finally:
+        sim.stop()
+    assert r.reason is ExitReason.COMPLETE, r.detail
+    assert events(tmp_path / "log") in endings(UP_TO_TOUCHDOWN, COMPLETE)
+
+
+def test_an_interrupt_in_track_brakes_lands_and_says_so(tmp_path):
+    """A first stop request while tracking: the brake-then-descend landing (trajectory.Brake,
+    trajectory.Then), the rest of the landing as on a whole flight, exit INTERRUPTED."""
+    from offboard.cli.run import setup_flight
+    cfg = quick_config(tmp_path, options={"hover": {"duration_s": 60.0}})
+    setup = setup_flight(argparse.Namespace(config=str(cfg), mode="rates", trajectory="hover", rate_hz=None))
+    port = free_udp_port()
+    sim = Sim(cfg, port, log_path=tmp_path / "sim.log")
+    log_dir = tmp_path / "log"
+    log = FlightLog(log_dir, controller=setup.controller)
+    link = open_link("pymavlink", f"udpin:127.0.0.1:{port}", on_frame=log.record_mavlink)
+    flight = Flight(link, setup.controller, setup.fc, "hover", setup.rate_hz, sync_state=True, log=log,
+                    trajectory_options=setup.fc.options_for("hover"), echo=lambda s: None)
+    box = {}
+    th = threading.Thread(target=lambda: box.update(r=flight.run()))
+    th.start()
+    try:
+        assert wait_phase(log_dir, "track", 90.0)
+        flight.request_stop()
+        th.join(90.0)
+        assert not th.is_alive()
+    finally:
+        link.close()
+        log.close()
+        sim.stop()
+    assert box["r"].reason is ExitReason.INTERRUPTED, box["r"].detail
+    before = UP_TO_TOUCHDOWN[:UP_TO_TOUCHDOWN.index(("phase", "land"))]
+    middle = (before + [("interrupt", "interrupted: landing here (Ctrl-C again to stop at once)")]
+              + UP_TO_TOUCHDOWN[len(before):])
+    assert events(log_dir) in endings(middle, INTERRUPTED)
