@@ -54,7 +54,7 @@ from .link.px4 import (ACK_TEMPORARILY_REJECTED, CAP_FTP, LAND as LAND_MODE, OFF
                       mode_refusal)
 from .loop import GarbageOffPath, LoopStats, Pacer
 from .state import AttitudeSetpoint, Setpoint
-from .trajectory import Reference
+from .trajectory import Brake, Reference, Then, hold_reference
 
 # Ground contact during the landing, for this long on the vehicle's clock (s): the vehicle's land
 # detector says landed (EXTENDED_SYS_STATE), or (a vehicle that reports no landed state) the
@@ -206,46 +206,6 @@ def _wire_attrs(sp: Setpoint) -> tuple[str, ...]:
     if hasattr(sp, "roll_rate_rad_s"):
         return ("thrust", "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")
     return ("thrust", "roll", "pitch", "yaw")
-
-
-class Brake:
-    """A stop from ``velocity_ned_m_s`` at constant deceleration ``decel_m_s2`` (m/s^2), then rest:
-    the reference an interrupt flies before it lands, so a vehicle crossing the figure-8 at speed
-    is not asked to stop dead on the spot."""
-
-    def __init__(self, position_ned_m: np.ndarray, velocity_ned_m_s: np.ndarray, yaw_rad: float,
-                 decel_m_s2: float = BRAKE_DECEL_M_S2):
-        self.p0 = np.asarray(position_ned_m, dtype=float).copy()
-        self.v0 = np.asarray(velocity_ned_m_s, dtype=float).copy()
-        self.v0[2] = 0.0          # the altitude is held; only the horizontal motion is stopped
-        speed = float(np.linalg.norm(self.v0))
-        self.duration_s = speed / decel_m_s2
-        self.a = -self.v0 / self.duration_s if speed > 0 else np.zeros(3)
-        self.yaw_rad = float(yaw_rad)
-
-    def sample(self, t_s: float) -> Reference:
-        t = min(max(t_s, 0.0), self.duration_s)
-        accel = self.a if 0.0 <= t_s < self.duration_s else np.zeros(3)
-        return Reference(self.p0 + self.v0 * t + 0.5 * self.a * t * t, self.v0 + self.a * t, accel.copy(),
-                         self.yaw_rad, 0.0)
-
-
-class Then:
-    """``first`` then ``second`` (each a trajectory with ``duration_s`` and ``sample``)."""
-
-    def __init__(self, first, second):
-        self.first, self.second = first, second
-        self.duration_s = first.duration_s + second.duration_s
-
-    def sample(self, t_s: float) -> Reference:
-        if t_s < self.first.duration_s:
-            return self.first.sample(t_s)
-        return self.second.sample(t_s - self.first.duration_s)
-
-
-def _hold_ref(position_ned_m: np.ndarray, yaw_rad: float) -> Reference:
-    z = np.zeros(3)
-    return Reference(np.asarray(position_ned_m, dtype=float).copy(), z, z, float(yaw_rad), 0.0)
 
 
 class Flight:
@@ -520,7 +480,7 @@ class Flight:
                             e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
                             sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
                     else:
-                        ref = _hold_ref(state.position_ned_m, state.euler_rad[2])
+                        ref = hold_reference(state.position_ned_m, state.euler_rad[2])
                         info = idle_info(ctl, sp)
                         if self._phase in (Phase.TOUCHDOWN, Phase.DISARM):
                             td = self.result.touchdown
@@ -836,7 +796,7 @@ class Flight:
             self._say("interrupt", "interrupted: landing here (Ctrl-C again to stop at once)")
             # Stop from where the reference is going (not dead on the spot), then descend.
             ref = self._reference(s.vehicle_time_s)
-            brake = Brake(ref.position_ned_m, ref.velocity_ned_m_s, ref.yaw_rad)
+            brake = Brake(ref.position_ned_m, ref.velocity_ned_m_s, ref.yaw_rad, BRAKE_DECEL_M_S2)
             self._start_landing(ref.position_ned_m, s.vehicle_time_s, brake)
         elif ph in (Phase.PRESTREAM, Phase.ARM, Phase.OFFBOARD):
             raise _Stop(ExitReason.INTERRUPTED, "interrupted before take-off")

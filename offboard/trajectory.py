@@ -552,6 +552,51 @@ def land(from_ned_m: Sequence[float], ground_down_m: float, speed_m_s: float = 0
     return Waypoints(p, [Waypoint((p[0], p[1], float(ground_down_m)), speed_m_s, yaw_rad)], start_yaw_rad=yaw_rad)
 
 
+def hold_reference(position_ned_m: Sequence[float], yaw_rad: float) -> Reference:
+    """At rest at ``position_ned_m`` (NED, m) heading ``yaw_rad`` (rad): what the log records as
+    the reference on a step where no trajectory is flown (on the ground)."""
+    return Reference(np.array(position_ned_m, dtype=float), _ZERO3, _ZERO3, float(yaw_rad), 0.0)
+
+
+class Brake:
+    """A horizontal stop from ``velocity_ned_m_s`` (NED, m/s) at constant deceleration
+    ``decel_m_s2`` (m/s^2), then rest at the stop point, the altitude held: so a vehicle
+    crossing a figure-8 at speed is not asked to stop dead on the spot. Velocity is continuous;
+    the acceleration steps to ``-decel`` at the start and back to 0 at ``duration_s``."""
+
+    def __init__(self, position_ned_m: Sequence[float], velocity_ned_m_s: Sequence[float], yaw_rad: float,
+                 decel_m_s2: float):
+        if not decel_m_s2 > 0.0:
+            raise ValueError(f"brake decel_m_s2 must be > 0, got {decel_m_s2}")
+        self.p0 = np.array(position_ned_m, dtype=float)
+        self.v0 = np.array(velocity_ned_m_s, dtype=float)
+        self.v0[2] = 0.0          # the altitude is held; only the horizontal motion is stopped
+        speed = float(np.linalg.norm(self.v0))
+        self.duration_s = speed / decel_m_s2
+        self.a = -self.v0 / self.duration_s if speed > 0 else np.zeros(3)
+        self.yaw_rad = float(yaw_rad)
+
+    def sample(self, t_s: float) -> Reference:
+        t = min(max(t_s, 0.0), self.duration_s)
+        accel = self.a if 0.0 <= t_s < self.duration_s else np.zeros(3)
+        return Reference(self.p0 + self.v0 * t + 0.5 * self.a * t * t, self.v0 + self.a * t, accel.copy(),
+                         self.yaw_rad, 0.0)
+
+
+class Then:
+    """``first`` then ``second`` (each a :class:`Trajectory`): ``second`` starts, at its own time 0,
+    when ``first`` reaches its ``duration_s``."""
+
+    def __init__(self, first: Trajectory, second: Trajectory):
+        self.first, self.second = first, second
+        self.duration_s = first.duration_s + second.duration_s
+
+    def sample(self, t_s: float) -> Reference:
+        if t_s < self.first.duration_s:
+            return self.first.sample(t_s)
+        return self.second.sample(t_s - self.first.duration_s)
+
+
 def _vec3(v: Sequence[float], what: str) -> np.ndarray:
     a = np.asarray(v, dtype=float).reshape(-1)
     if a.shape != (3,) or not np.all(np.isfinite(a)):

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from offboard.config import ConfigError
-from offboard.trajectory import (Circle, Figure8, Hover, PhaseProfile, Waypoint, Waypoints, land,
-                                 load_trajectory, smoothstep, smoothstep_d1, smoothstep_d2, smoothstep_d3, smoothstep_integral,
+from offboard.trajectory import (Brake, Circle, Figure8, Hover, PhaseProfile, Then, Waypoint, Waypoints, hold_reference,
+                                 land, load_trajectory, smoothstep, smoothstep_d1, smoothstep_d2, smoothstep_d3, smoothstep_integral,
                                  takeoff)
 
 START = np.array([1.0, -2.0, 0.0])
@@ -151,6 +151,60 @@ def test_takeoff_and_land_are_vertical_moves():
     assert up.duration_s == pytest.approx(1.875 * 2.0 / 0.5)
     down = land((1.0, 2.0, -2.0), 0.0, 0.4)
     np.testing.assert_allclose(down.sample(down.duration_s).position_ned_m, [1.0, 2.0, 0.0])
+
+
+def test_brake_stops_horizontally_in_the_stopping_distance():
+    # v^2 = 2 a d: from 3 m/s north-east at 1.5 m/s^2 the stop is 3 m along the way, in 2 s.
+    v = np.array([3.0 / math.sqrt(2), 3.0 / math.sqrt(2), -0.7])      # the climb rate is not braked
+    b = Brake((1.0, 2.0, -3.0), v, yaw_rad=0.4, decel_m_s2=1.5)
+    assert b.duration_s == pytest.approx(2.0)
+    stop = b.sample(b.duration_s)
+    np.testing.assert_allclose(stop.position_ned_m, [1.0 + 3.0 / math.sqrt(2), 2.0 + 3.0 / math.sqrt(2), -3.0])
+    np.testing.assert_allclose(stop.velocity_ned_m_s, 0.0, atol=1e-12)
+    for t in np.linspace(0.01, 1.99, 9):
+        r = b.sample(float(t))
+        dv, da, _, _ = numeric_derivatives(b, float(t))
+        np.testing.assert_allclose(r.velocity_ned_m_s, dv, atol=1e-6)
+        assert float(np.linalg.norm(r.accel_ned_m_s2)) == pytest.approx(1.5)
+        assert r.yaw_rad == 0.4 and r.position_ned_m[2] == -3.0
+    # Before it starts it holds the start, after the stop it rests there.
+    np.testing.assert_allclose(b.sample(-1.0).position_ned_m, [1.0, 2.0, -3.0])
+    after = b.sample(5.0)
+    np.testing.assert_allclose(after.position_ned_m, stop.position_ned_m)
+    np.testing.assert_allclose(after.accel_ned_m_s2, 0.0)
+
+
+def test_brake_at_rest_is_a_hold_and_a_bad_deceleration_is_refused():
+    b = Brake((1.0, 2.0, -3.0), (0.0, 0.0, 0.5), yaw_rad=0.0, decel_m_s2=1.5)
+    assert b.duration_s == 0.0
+    np.testing.assert_allclose(b.sample(0.0).position_ned_m, [1.0, 2.0, -3.0])
+    np.testing.assert_allclose(b.sample(1.0).velocity_ned_m_s, 0.0)
+    with pytest.raises(ValueError, match="decel_m_s2"):
+        Brake((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 0.0, decel_m_s2=0.0)
+
+
+def test_then_flies_the_second_from_where_the_first_ends():
+    b = Brake((0.0, 0.0, -2.0), (2.0, 0.0, 0.0), 0.0, decel_m_s2=1.0)
+    down = land(b.sample(b.duration_s).position_ned_m, 0.0, 0.5)
+    both = Then(b, down)
+    assert both.duration_s == pytest.approx(b.duration_s + down.duration_s)
+    t_join = b.duration_s
+    before, after = both.sample(t_join - 1e-9), both.sample(t_join)
+    np.testing.assert_allclose(before.position_ned_m, [2.0, 0.0, -2.0], atol=1e-8)
+    np.testing.assert_allclose(after.position_ned_m, [2.0, 0.0, -2.0])
+    np.testing.assert_allclose(both.sample(1.0).position_ned_m, b.sample(1.0).position_ned_m)
+    np.testing.assert_allclose(both.sample(t_join + 1.0).position_ned_m, down.sample(1.0).position_ned_m)
+    np.testing.assert_allclose(both.sample(both.duration_s + 1.0).position_ned_m, [2.0, 0.0, 0.0])
+
+
+def test_hold_reference_is_at_rest_where_it_is_told():
+    p = np.array([1.0, 2.0, -3.0])
+    r = hold_reference(p, 0.5)
+    p[0] = 9.0                       # the reference keeps its own copy
+    np.testing.assert_allclose(r.position_ned_m, [1.0, 2.0, -3.0])
+    np.testing.assert_allclose(r.velocity_ned_m_s, 0.0)
+    np.testing.assert_allclose(r.accel_ned_m_s2, 0.0)
+    assert r.yaw_rad == 0.5 and r.yaw_rate_rad_s == 0.0
 
 
 @settings(max_examples=25, deadline=None)
