@@ -189,10 +189,7 @@ class _Stop(Exception):
 
 def idle_info(controller: Controller, sp: Setpoint) -> StepInfo:
     """A StepInfo for a step where the law did not run (idle setpoint), for the CSV."""
-    if isinstance(sp, AttitudeSetpoint):
-        wire = (sp.thrust, *[float(x) for x in sp.attitude_quat])
-    else:
-        wire = tuple(float(getattr(sp, f)) for f in _wire_attrs(sp))
+    wire = sp.wire_values()
     cmd = np.zeros(len(controller.command_names))
     cmd[0] = controller.thrust_n(sp.thrust)
     return StepInfo(error=np.zeros(len(controller.error_names)), command=cmd, command_unlimited=cmd.copy(),
@@ -200,12 +197,6 @@ def idle_info(controller: Controller, sp: Setpoint) -> StepInfo:
                     thrust_saturated=False, attitude_saturated=False, error_clamped=False,
                     integrating=False, integral=tuple(controller.integral.tolist()),
                     error_names=controller.error_names, command_names=controller.command_names)
-
-
-def _wire_attrs(sp: Setpoint) -> tuple[str, ...]:
-    if hasattr(sp, "roll_rate_rad_s"):
-        return ("thrust", "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")
-    return ("thrust", "roll", "pitch", "yaw")
 
 
 class Flight:

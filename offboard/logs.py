@@ -33,8 +33,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .controller import SETPOINT_FIELDS, UNITS, StepInfo
-from .state import VehicleState
+from .controller import UNITS, StepInfo
+from .state import SETPOINT_TYPES, VehicleState
 from .trajectory import Reference
 
 TLOG_NAME = "flight.tlog"
@@ -57,7 +57,7 @@ def csv_columns(error_names: Sequence[str], command_names: Sequence[str], mode: 
     return (("t_s", "phase") + STATE_COLUMNS + REF_COLUMNS + FF_COLUMNS
             + tuple(f"err_{n}_{UNITS[n]}" for n in error_names)
             + tuple(f"cmd_{n}_{UNITS[n]}" for n in command_names)
-            + tuple(f"sp_{f}" for f in SETPOINT_FIELDS[mode])
+            + tuple(f"sp_{f}" for f in SETPOINT_TYPES[mode].FIELDS)
             + FLAG_COLUMNS + TIMING_COLUMNS)
 
 
@@ -126,7 +126,7 @@ class FlightLog:
 
     def _start_csv(self, error_names, command_names, mode: str) -> None:
         self._columns = csv_columns(error_names, command_names, mode)
-        self._n_err, self._n_cmd, self._n_sp = len(error_names), len(command_names), len(SETPOINT_FIELDS[mode])
+        self._n_err, self._n_cmd, self._n_sp = len(error_names), len(command_names), len(SETPOINT_TYPES[mode].FIELDS)
         n_numbers = len(self._columns) - 2
         self._fmt = "%.6f,%s," + ",".join(["%.7g"] * n_numbers) + "\n"
         self._csv.write(",".join(self._columns) + "\n")

@@ -7,6 +7,7 @@ body -> world.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -50,30 +51,50 @@ class VehicleState:
 class ThrustTorqueSetpoint:
     """SET_ACTUATOR_CONTROL_TARGET group 0: thrust in [0, 1], torques in [-1, 1] (REFERENCE.md)."""
 
+    # The wire values' names, in the order wire_values() gives them (the CSV's sp_* columns).
+    FIELDS: ClassVar[tuple[str, ...]] = ("thrust", "roll", "pitch", "yaw")
+
     thrust: float
     roll: float
     pitch: float
     yaw: float
+
+    def wire_values(self) -> tuple[float, ...]:
+        return (float(self.thrust), float(self.roll), float(self.pitch), float(self.yaw))
 
 
 @dataclass(frozen=True)
 class RatesSetpoint:
     """SET_ATTITUDE_TARGET body rates + thrust (type_mask 128)."""
 
+    FIELDS: ClassVar[tuple[str, ...]] = ("thrust", "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s")
+
     thrust: float
     roll_rate_rad_s: float
     pitch_rate_rad_s: float
     yaw_rate_rad_s: float
+
+    def wire_values(self) -> tuple[float, ...]:
+        return (float(self.thrust), float(self.roll_rate_rad_s), float(self.pitch_rate_rad_s),
+                float(self.yaw_rate_rad_s))
 
 
 @dataclass(frozen=True)
 class AttitudeSetpoint:
     """SET_ATTITUDE_TARGET attitude + thrust (type_mask 7)."""
 
+    FIELDS: ClassVar[tuple[str, ...]] = ("thrust", "qw", "qx", "qy", "qz")
+
     thrust: float
     attitude_quat: np.ndarray           # (4,) w, x, y, z
 
+    def wire_values(self) -> tuple[float, ...]:
+        return (float(self.thrust), *[float(x) for x in self.attitude_quat])
+
 
 Setpoint = ThrustTorqueSetpoint | RatesSetpoint | AttitudeSetpoint
-# The output modes, one setpoint type each (the one list: controller, [flight] mode, --mode).
-MODES = ("thrust-torque", "rates", "attitude")
+# The output modes and the setpoint type each flies (the one list: controller, [flight] mode,
+# --mode, the CSV's sp_* columns).
+SETPOINT_TYPES: dict[str, type[ThrustTorqueSetpoint] | type[RatesSetpoint] | type[AttitudeSetpoint]] = {
+    "thrust-torque": ThrustTorqueSetpoint, "rates": RatesSetpoint, "attitude": AttitudeSetpoint}
+MODES = tuple(SETPOINT_TYPES)

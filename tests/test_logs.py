@@ -111,6 +111,36 @@ def test_csv_columns_have_units_and_values_read_back(tmp_path):
     assert data.meta["limits"]["max_tilt_deg"] == CFG.controller.max_tilt_deg
 
 
+# The setpoint columns as flight logs have always had them (analysis scripts read them by name).
+SP_COLUMNS = {"thrust-torque": ("sp_thrust", "sp_roll", "sp_pitch", "sp_yaw"),
+              "rates": ("sp_thrust", "sp_roll_rate_rad_s", "sp_pitch_rate_rad_s", "sp_yaw_rate_rad_s"),
+              "attitude": ("sp_thrust", "sp_qw", "sp_qx", "sp_qy", "sp_qz")}
+
+
+@pytest.mark.parametrize("kind,mode", [("lqi", "thrust-torque"), ("rates", "rates"), ("attitude", "attitude")])
+def test_setpoint_columns_are_what_each_setpoint_puts_on_the_wire(tmp_path, kind, mode):
+    from offboard.controller import SETPOINT_FIELDS
+    from offboard.flight import idle_info
+    from offboard.link.encode import idle_setpoint
+    from offboard.state import SETPOINT_TYPES
+    ctrl = make_controller(kind, mode)
+    assert SETPOINT_FIELDS[mode] == SETPOINT_TYPES[mode].FIELDS
+    ref = Hover([0.0, 0.0, -2.0], 0.3, 5.0).sample(0.0)
+    st = state_at([0.1, -0.2, -1.9])
+    sp, info = ctrl.step(st, ref, 0.004)
+    assert type(sp) is SETPOINT_TYPES[mode]
+    assert sp.wire_values() == info.setpoint and len(info.setpoint) == len(SP_COLUMNS[mode])
+    idle = idle_info(ctrl, idle_setpoint(mode, 0.3))
+    with FlightLog(tmp_path, controller=ctrl) as log:
+        log.record_step(0.0, st, ref, info, 0.002, 25e-6, 5e-6, False, "track")
+        log.record_step(0.01, st, ref, idle, 0.002, 25e-6, 5e-6, False, "prestream")
+    data = read_log(tmp_path)
+    assert tuple(c for c in data.columns if c.startswith("sp_")) == SP_COLUMNS[mode]
+    for i, col in enumerate(SP_COLUMNS[mode]):
+        np.testing.assert_allclose(data.col(col), [info.setpoint[i], idle.setpoint[i]], rtol=1e-6, atol=1e-12)
+    assert data.col("sp_thrust")[1] == 0.0
+
+
 def test_header_from_the_first_step_when_no_controller_given(tmp_path):
     ctrl = make_controller("attitude", "attitude")
     ref = Hover([0.0, 0.0, -2.0]).sample(0.0)
