@@ -47,14 +47,14 @@ import numpy as np
 from . import trajectory as traj_mod
 from .controller import Controller, ControllerError, StepInfo
 from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat, trajectory_outside
-from .link import CommandResult, Link, LinkError, NoHeartbeatError
+from .link import CommandResult, Link, LinkError, NoHeartbeatError, VehicleStatus
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
 from .link.px4 import (ACK_TEMPORARILY_REJECTED, CAP_FTP, LAND as LAND_MODE, OFFBOARD, ack_name, version_string,
                       mode_refusal)
 from .loop import GarbageOffPath, LoopStats, Pacer
 from .state import AttitudeSetpoint, Setpoint
-from .trajectory import Brake, Reference, Then, hold_reference
+from .trajectory import Brake, Reference, Then, Trajectory, hold_reference
 
 # Ground contact during the landing, for this long on the vehicle's clock (s): the vehicle's land
 # detector says landed (EXTENDED_SYS_STATE), or (a vehicle that reports no landed state) the
@@ -205,29 +205,75 @@ class Flight:
     ``log`` is an :class:`offboard.logs.FlightLog` (or None); ``echo`` prints progress lines.
     ``connected``: the link is already connected (a flight again after a reconnect,
     :mod:`offboard.reconnect`): skip the connect, wait for a state newer than the last one.
+    ``t0_s``: the ``time.monotonic()`` the events' times count from (default: now), so the
+    flights of one session share one time base in events.csv.
+
+    The flight is one loop over fresh states (:meth:`_loop`): each step computes and sends its
+    setpoint, then checks and logs, then runs the step of its phase (``_prestream`` ... ``_disarm``,
+    in flight order below), which returns the phase to go to or None to stay.
     """
 
     def __init__(self, link: Link, controller: Controller, fc: FlightConfig, trajectory: str,
                  rate_hz: float, sync_state: bool = False, log=None,
                  trajectory_options: dict | None = None, echo: Callable[[str], None] | None = None,
-                 connected: bool = False, force_disarm: bool = False):
-        self.connected = connected
-        self.force_disarm = force_disarm
+                 connected: bool = False, force_disarm: bool = False, t0_s: float | None = None):
         self.link, self.controller, self.fc = link, controller, fc
-        self.mode = controller.mode
+        self.mode: str = controller.mode
         self.trajectory_spec = trajectory
         self.trajectory_options = dict(trajectory_options or {})
         self.rate_hz = float(rate_hz)
         self.sync_state = sync_state
         self.log = log
         self.echo = echo or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.connected = connected
+        self.force_disarm = force_disarm
         self.result = FlightResult(ExitReason.COMPLETE)
         self.stats = LoopStats(period_s=1.0 / self.rate_hz)
+        self._t_wall0: float = time.monotonic() if t0_s is None else float(t0_s)
+        # Signals, and the worker thread commands run on.
         self._stop_requests = 0
-        self._phase: Phase | None = None
+        self._interrupted = False                 # a first stop request is being acted on
         self._finished = threading.Event()
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="commands")
-        self._t_wall0 = time.monotonic()
+        self._future: concurrent.futures.Future | None = None
+        # Where it flies from and what (set from the first state).
+        self._home: Home | None = None
+        self._yaw0_rad = 0.0
+        self._takeoff_path: Trajectory | None = None
+        self._track_path: Trajectory | None = None
+        self._land_path: Trajectory | None = None
+        # The phase: since when (vehicle clock s, wall s), and the path it flies (airborne phases).
+        self._phase: Phase | None = None
+        self._phase_t0 = 0.0
+        self._phase_wall0 = 0.0
+        self._path: Trajectory | None = None
+        self._steps: dict[Phase, Callable[[StateSample, VehicleStatus], Phase | None]] = {
+            Phase.PRESTREAM: self._prestream, Phase.ARM: self._arm, Phase.OFFBOARD: self._offboard,
+            Phase.TAKEOFF: self._takeoff, Phase.TRACK: self._track, Phase.LAND: self._land,
+            Phase.TOUCHDOWN: self._touchdown, Phase.DISARM: self._disarm}
+        # Pacing: the loop's timer (None: on each state as it arrives) and the ground phases' one.
+        self._pacer: Pacer | None = None
+        self._ground_pacer: Pacer | None = None
+        self._rate_probe = [0, 0.0, 0.0]          # prestream: states, first and last vehicle time (s)
+        # What the phases keep between steps.
+        self._confirm_deadline = math.inf         # wall s by which the HEARTBEAT must confirm a command
+        self._mode_resends = 0
+        self._ref: Reference | None = None        # the last reference flown
+        self._touch_t: float | None = None        # vehicle s the ground contact began
+        self._hand_over_landing = False           # the vehicle has a land detector: AUTO.LAND lands it
+        self._handover: str | None = None         # None, "pending", "done", "refused"
+        self._handover_wall = 0.0
+        self._disarm_refusals = 0
+        self._disarm_next = 0.0                   # wall s of the next disarm request
+        # Tracking error in TRACK (m).
+        self._track_sq_err_m2 = 0.0
+        self._track_n = 0
+        self._track_max_m = 0.0
+
+    @property
+    def finished(self) -> bool:
+        """:meth:`run` has returned (or is returning): a stop request has nothing to stop."""
+        return self._finished.is_set()
 
     # --- signals -----------------------------------------------------------------------------
 
@@ -256,7 +302,9 @@ class Flight:
     def run(self) -> FlightResult:
         r = self.result
         try:
-            self._fly()
+            first = self._connect()
+            self._plan(first)
+            self._loop(first)
         except _Stop as s:
             r.reason, r.detail = s.reason, s.detail
         except Interrupt as e:
@@ -273,8 +321,10 @@ class Flight:
                   + (f"; {r.detail}" if r.detail else ""))
         return r
 
-    def _fly(self) -> None:
-        fc, link, r = self.fc, self.link, self.result
+    def _connect(self) -> StateSample:
+        """The vehicle's HEARTBEAT (connect, or still fresh after a reconnect), its streams asked
+        for, its output mode checked; returns its first fresh state."""
+        fc, link = self.fc, self.link
         seen = link.latest() if self.connected else None
         if self.connected:
             st = link.status()
@@ -283,15 +333,13 @@ class Flight:
         else:
             try:
                 st = link.connect(fc.connect_timeout_s)
-            except NoHeartbeatError as e:
-                raise _Stop(ExitReason.NO_HEARTBEAT, str(e)) from None
-            except LinkError as e:
+            except (NoHeartbeatError, LinkError) as e:
                 raise _Stop(ExitReason.NO_HEARTBEAT, str(e)) from None
         self._say("connect", f"vehicle system {st.system_id} component {st.component_id}, mode "
                   f"{st.mode.name}, {'armed' if st.armed else 'disarmed'} (link {link.name})")
         for s in link.request_streams(self.rate_hz):
             line = f"{s.message} at {s.rate_hz:g} Hz: {s.result.describe()}"
-            r.streams.append(line)
+            self.result.streams.append(line)
             if not s.result.ok:
                 self._say("warning", line + " (continuing with what the vehicle sends)")
         self._check_mode_capability(st)
@@ -301,21 +349,26 @@ class Flight:
                         f"no attitude and local position state within {fc.connect_timeout_s:g} s of connecting "
                         f"(received {link.counters.rx_messages} messages); check that the vehicle has a local "
                         "position estimate and sends ATTITUDE_QUATERNION (or ATTITUDE) and LOCAL_POSITION_NED")
+        return first
+
+    def _plan(self, first: StateSample) -> None:
+        """The take-off and the trajectory from where the vehicle stands; refused (nothing armed)
+        when the path leaves the envelope."""
+        fc = self.fc
         self._home = Home(first.state.position_ned_m.copy())
-        self._yaw0 = float(first.state.euler_rad[2])
+        self._yaw0_rad = float(first.state.euler_rad[2])
         try:
-            self._trajectory = traj_mod.load_trajectory(
+            self._track_path = traj_mod.load_trajectory(
                 self.trajectory_spec, self._home.position_ned_m, fc.takeoff_altitude_m,
-                yaw_rad=self._yaw0, **self.trajectory_options)
+                yaw_rad=self._yaw0_rad, **self.trajectory_options)
         except ValueError as e:
             raise _Stop(ExitReason.REFUSED, f"bad trajectory {self.trajectory_spec!r}: {e}") from None
-        outside = trajectory_outside(fc, self._home, self._trajectory)
+        outside = trajectory_outside(fc, self._home, self._track_path)
         if outside and fc.check_path_before_arming:      # from where the vehicle stands: before anything is armed
             self.result.in_envelope = False
             raise _Stop(ExitReason.ENVELOPE, f"not flying {self.trajectory_spec}: {outside}; nothing was armed")
-        self._takeoff = traj_mod.takeoff(self._home.position_ned_m, fc.takeoff_altitude_m,
-                                         fc.takeoff_speed_m_s, self._yaw0)
-        self._loop(first)
+        self._takeoff_path = traj_mod.takeoff(self._home.position_ned_m, fc.takeoff_altitude_m,
+                                              fc.takeoff_speed_m_s, self._yaw0_rad)
 
     def _on_vehicle_text(self, ev) -> None:
         """An EVENT from the vehicle in words: console and event log (its protocol-level ones,
@@ -326,7 +379,7 @@ class Flight:
         else:
             self._say("vehicle", line)
 
-    def _check_mode_capability(self, st) -> None:
+    def _check_mode_capability(self, st: VehicleStatus) -> None:
         """Refuse, before arming, an output mode the vehicle says it does not take (its
         AUTOPILOT_VERSION capabilities); a vehicle that does not answer is flown, with a warning."""
         events = self.link.events
@@ -350,11 +403,69 @@ class Flight:
 
     # --- the loop ----------------------------------------------------------------------------------
 
-    def _enter(self, phase: Phase, t_v: float) -> None:
-        self._phase, self._phase_t0 = phase, t_v
-        self._phase_wall0 = time.monotonic()
-        self.result.phases.append((phase.value, t_v))
-        self._event("phase", phase.value)
+    def _loop(self, first: StateSample) -> None:
+        """Every fresh state: its setpoint computed and sent (nothing else between the state and
+        the wire), then the vehicle's HEARTBEAT, the envelope and the log, then the phase's step."""
+        ctl, link = self.controller, self.link
+        self._pacer = None if self.sync_state else Pacer(self.rate_hz, spin_s=self.fc.busy_poll_us * 1e-6)
+        self._ground_pacer = Pacer(self.rate_hz)
+        self._rate_probe = [0, first.vehicle_time_s, first.vehicle_time_s]
+        mark = None
+        last_tv = first.vehicle_time_s
+        self._enter(Phase.PRESTREAM, first.vehicle_time_s)
+        try:
+            with GarbageOffPath() as garbage:
+                while True:
+                    garbage.collect()
+                    s = self._next_state(self._pacer, mark)
+                    if s is None:
+                        continue
+                    mark = s.mark
+                    t0 = time.perf_counter()
+                    t_v = s.vehicle_time_s
+                    dt = min(max(t_v - last_tv, 0.0), 0.1)
+                    last_tv = t_v
+                    state = s.state
+                    airborne = self._phase in AIRBORNE
+                    if airborne:
+                        ref = self._path.sample(t_v - self._phase_t0)
+                        try:
+                            sp = ctl.command(state, ref, dt)
+                        except ControllerError as e:
+                            raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+                    elif self._phase in (Phase.TOUCHDOWN, Phase.DISARM) and self.mode == "attitude":
+                        # On the ground: zero thrust and the attitude it has, so nothing is corrected
+                        # against the ground (a level command on a slope tips it).
+                        ref = None
+                        sp = AttitudeSetpoint(thrust=0.0, attitude_quat=np.array(state.attitude_quat, dtype=float))
+                    else:
+                        ref = None
+                        sp = idle_setpoint(self.mode, state.euler_rad[2])
+                    t1 = time.perf_counter()
+                    try:
+                        link.send_setpoint(sp, int(round(t_v * 1000)))
+                    except NotFiniteSetpoint as e:
+                        raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+                    except (LinkError, OSError) as e:
+                        raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
+                    t2 = time.perf_counter()
+                    # From here on the step is off the state->setpoint path. A failsafe found here
+                    # stops commanding before the next state is read, one setpoint later than a
+                    # test before the send would have.
+                    st = self._vehicle_status()
+                    self._check_and_log(s, ref, sp, airborne, t1 - t0, t2 - t1)
+                    if self._stop_requests and not self._interrupted:
+                        self._on_interrupt(s)
+                    self._advance(s, st)
+                    if self._phase is Phase.DONE:
+                        return
+        except _Stop as stop:
+            self._failsafe(stop)
+            raise
+        finally:
+            if self._track_n:
+                self.result.track_rms_m = math.sqrt(self._track_sq_err_m2 / self._track_n)
+                self.result.track_max_m = self._track_max_m
 
     def _next_state(self, pacer: Pacer | None, mark) -> StateSample | None:
         """A state fresher than ``mark``; None when there is none yet but the last is not stale.
@@ -390,125 +501,213 @@ class Flight:
                     f"no fresh state for {age * 1e3:.0f} ms (bound state_max_age_s = "
                     f"{self.fc.state_max_age_s * 1e3:.0f} ms); the vehicle or the link stopped sending")
 
-    def _loop(self, first: StateSample) -> None:
-        fc, link, ctl = self.fc, self.link, self.controller
-        self._pacer = None if self.sync_state else Pacer(self.rate_hz, spin_s=fc.busy_poll_us * 1e-6)
-        self._ground_pacer = Pacer(self.rate_hz)
-        self._rate_probe = [0, first.vehicle_time_s, first.vehicle_time_s]   # states, first and last time (s)
-        mark = None
-        last_tv = first.vehicle_time_s
-        self._enter(Phase.PRESTREAM, first.vehicle_time_s)
-        self._future: concurrent.futures.Future | None = None
-        self._confirm_deadline = math.inf
-        self._touch_t: float | None = None
-        self._ref: Reference | None = None
-        self._handover: str | None = None  # None, "pending", "done", "refused"
-        self._interrupted = False
-        self._land_traj = None
-        sq_err, n_err, max_err = 0.0, 0, 0.0
-        try:
-            with GarbageOffPath() as garbage:
-                while True:
-                    garbage.collect()
-                    s = self._next_state(self._pacer, mark)
-                    if s is None:
-                        continue
-                    mark = s.mark
-                    if self._phase is Phase.PRESTREAM:
-                        probe = self._rate_probe
-                        probe[0] += 1
-                        probe[2] = s.vehicle_time_s
-                    t0 = time.perf_counter()
-                    t_v = s.vehicle_time_s
-                    dt = min(max(t_v - last_tv, 0.0), 0.1)
-                    last_tv = t_v
-                    state = s.state
-                    airborne = self._phase in AIRBORNE
-                    if airborne:
-                        ref = self._reference(t_v)
-                        self._ref = ref
-                        try:
-                            sp = ctl.command(state, ref, dt)
-                        except ControllerError as e:
-                            raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
-                    elif self._phase in (Phase.TOUCHDOWN, Phase.DISARM) and self.mode == "attitude":
-                        # On the ground: zero thrust and the attitude it has, so nothing is corrected
-                        # against the ground (a level command on a slope tips it).
-                        sp = AttitudeSetpoint(thrust=0.0, attitude_quat=np.array(state.attitude_quat, dtype=float))
-                    else:
-                        yaw = state.euler_rad[2]
-                        sp = idle_setpoint(self.mode, yaw)
-                    t1 = time.perf_counter()
-                    try:
-                        link.send_setpoint(sp, int(round(t_v * 1000)))
-                    except NotFiniteSetpoint as e:
-                        raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
-                    except (LinkError, OSError) as e:
-                        raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
-                    t2 = time.perf_counter()
-                    # From here on the step is off the state->setpoint path: what the vehicle says
-                    # (HEARTBEAT), the envelope test on the state whose setpoint just left, the
-                    # log, and the phase logic that decides what the next state's setpoint will
-                    # be. A failsafe found here stops commanding before the next state is read,
-                    # one setpoint later than a test before the send would have.
-                    st = link.status()
-                    if st is None or st.heartbeat_age_s > fc.heartbeat_timeout_s:
-                        age = st.heartbeat_age_s if st else math.inf
-                        raise _Stop(ExitReason.VEHICLE_LOST,
-                                    f"no vehicle HEARTBEAT for {age:.1f} s (heartbeat_timeout_s = "
-                                    f"{fc.heartbeat_timeout_s:g})")
-                    if airborne:
-                        info = ctl.last_info()
-                        why = check_envelope(fc, self._home, state.position_ned_m, state.velocity_ned_m_s,
-                                             state.attitude_quat, check_min_altitude=self._phase is Phase.TRACK)
-                        if why:
-                            self.result.in_envelope = False
-                            raise _Stop(ExitReason.ENVELOPE, why)
-                        # Bookkeeping for the report.
-                        tilt = math.degrees(tilt_from_quat(state.attitude_quat))
-                        self.result.max_tilt_deg = max(self.result.max_tilt_deg, tilt)
-                        if self._phase is Phase.TRACK:
-                            e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
-                            sq_err, n_err, max_err = sq_err + e * e, n_err + 1, max(max_err, e)
-                    else:
-                        ref = hold_reference(state.position_ned_m, state.euler_rad[2])
-                        info = idle_info(ctl, sp)
-                        if self._phase in (Phase.TOUCHDOWN, Phase.DISARM):
-                            td = self.result.touchdown
-                            td["max_tilt_deg"] = max(td.get("max_tilt_deg", 0.0),
-                                                     math.degrees(tilt_from_quat(state.attitude_quat)))
-                    age = state.age_s
-                    # Timing statistics are those of the flying loop; on the ground the loop is
-                    # paced on purpose and the figures would say nothing about the controller.
-                    missed = self.stats.add(age, t1 - t0, t2 - t1) if airborne else False
-                    if self.log is not None:
-                        self.log.record_step(t_v, state, ref, info, age, t1 - t0, t2 - t1, missed,
-                                             self._phase.value)
-                    if self._stop_requests and not self._interrupted:
-                        self._on_interrupt(s)
-                    self._advance(s, st)
-                    if self._phase is Phase.DONE:
-                        return
-        except _Stop as stop:
-            self._failsafe(stop)
-            raise
-        finally:
-            if n_err:
-                self.result.track_rms_m = math.sqrt(sq_err / n_err)
-                self.result.track_max_m = max_err
+    def _vehicle_status(self) -> VehicleStatus:
+        """What the vehicle's HEARTBEAT says; _Stop when it stopped coming."""
+        st = self.link.status()
+        if st is None or st.heartbeat_age_s > self.fc.heartbeat_timeout_s:
+            age = st.heartbeat_age_s if st else math.inf
+            raise _Stop(ExitReason.VEHICLE_LOST,
+                        f"no vehicle HEARTBEAT for {age:.1f} s (heartbeat_timeout_s = "
+                        f"{self.fc.heartbeat_timeout_s:g})")
+        return st
 
-    # --- phase logic -----------------------------------------------------------------------------
+    def _check_and_log(self, s: StateSample, ref: Reference | None, sp: Setpoint, airborne: bool,
+                       compute_s: float, send_s: float) -> None:
+        """The envelope test on the state whose setpoint just left (airborne), the report's
+        figures, and the step's CSV row; ``ref`` None: a ground step (the law did not run)."""
+        state = s.state
+        if airborne:
+            self._ref = ref
+            info = self.controller.last_info()
+            why = check_envelope(self.fc, self._home, state.position_ned_m, state.velocity_ned_m_s,
+                                 state.attitude_quat, check_min_altitude=self._phase is Phase.TRACK)
+            if why:
+                self.result.in_envelope = False
+                raise _Stop(ExitReason.ENVELOPE, why)
+            tilt = math.degrees(tilt_from_quat(state.attitude_quat))
+            self.result.max_tilt_deg = max(self.result.max_tilt_deg, tilt)
+            if self._phase is Phase.TRACK:
+                e = float(np.linalg.norm(state.position_ned_m - ref.position_ned_m))
+                self._track_sq_err_m2 += e * e
+                self._track_n += 1
+                self._track_max_m = max(self._track_max_m, e)
+        else:
+            ref = hold_reference(state.position_ned_m, state.euler_rad[2])
+            info = idle_info(self.controller, sp)
+            if self._phase in (Phase.TOUCHDOWN, Phase.DISARM):
+                td = self.result.touchdown
+                td["max_tilt_deg"] = max(td.get("max_tilt_deg", 0.0),
+                                         math.degrees(tilt_from_quat(state.attitude_quat)))
+        age = state.age_s
+        # Timing statistics are those of the flying loop; on the ground the loop is paced on
+        # purpose and the figures would say nothing about the controller.
+        missed = self.stats.add(age, compute_s, send_s) if airborne else False
+        if self.log is not None:
+            self.log.record_step(s.vehicle_time_s, state, ref, info, age, compute_s, send_s, missed,
+                                 self._phase.value)
 
-    def _reference(self, t_v: float) -> Reference:
-        t = t_v - self._phase_t0
-        if self._phase is Phase.TAKEOFF:
-            return self._takeoff.sample(t)
-        if self._phase is Phase.TRACK:
-            return self._trajectory.sample(t)
-        return self._land_traj.sample(t)
+    def _advance(self, s: StateSample, st: VehicleStatus) -> None:
+        """The phase's step; runs after the step's setpoint has left, and so decides what the next
+        state's setpoint will be (idle or the controller's, or none: a failsafe)."""
+        if self._phase in COMMANDING:
+            self._check_mode(st, self._phase)
+        nxt = self._steps[self._phase](s, st)
+        if nxt is not None:
+            self._enter(nxt, s.vehicle_time_s)
+
+    def _enter(self, phase: Phase, t_v: float) -> None:
+        """Into ``phase`` at vehicle time ``t_v`` (s); what a phase says as it begins comes after
+        its phase event."""
+        came_from = self._phase
+        self._phase, self._phase_t0 = phase, t_v
+        self._phase_wall0 = time.monotonic()
+        self._path = {Phase.TAKEOFF: self._takeoff_path, Phase.TRACK: self._track_path,
+                      Phase.LAND: self._land_path}.get(phase)
+        self.result.phases.append((phase.value, t_v))
+        self._event("phase", phase.value)
+        if phase is Phase.TRACK:
+            self._say("track", f"tracking {self.trajectory_spec} ({self._track_path.duration_s:.1f} s)")
+        elif phase is Phase.LAND and came_from is not Phase.LAND:
+            self._say("land", "landing")      # (a landing taken over from the vehicle says why instead)
+        elif phase is Phase.DONE and self._interrupted:
+            raise _Stop(ExitReason.INTERRUPTED, "landed and disarmed after the interrupt")
+
+    def _wall_in_phase(self) -> float:
+        return time.monotonic() - self._phase_wall0
+
+    # --- the phases, in flight order: each returns the phase to go to, or None to stay ----------
+
+    def _prestream(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """Idle setpoints for pre_stream_s (wall), the arriving state rate measured; then arm."""
+        probe = self._rate_probe
+        probe[0] += 1
+        probe[2] = s.vehicle_time_s
+        if self._wall_in_phase() < self.fc.pre_stream_s:
+            return None
+        self._measure_state_rate()
+        self._ask(self._arm_until_accepted)
+        return Phase.ARM
+
+    def _arm(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """The arm command answered (not refused), the HEARTBEAT must show armed; then OFFBOARD."""
+        if not self._answered("arming"):
+            return None
+        if st.armed:
+            self._say("armed", "armed")
+            self._mode_resends = 0
+            self._ask(self.link.set_mode, OFFBOARD, OFFBOARD_RETRIES)
+            return Phase.OFFBOARD
+        if time.monotonic() > self._confirm_deadline:
+            raise _Stop(ExitReason.REFUSED, "arming was sent (accepted, or its ACK lost) but the HEARTBEAT never "
+                        "showed the vehicle armed; check the vehicle's pre-arm state")
+        return None
+
+    def _offboard(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """DO_SET_MODE OFFBOARD answered (not refused), the HEARTBEAT must show it; then take off."""
+        if not self._answered("switching to OFFBOARD"):
+            return None
+        if st.mode == OFFBOARD and st.armed:
+            self._say("mode", "in OFFBOARD, taking off")
+            self.controller.reset(on_ground=True)
+            return Phase.TAKEOFF
+        if time.monotonic() <= self._confirm_deadline:
+            return None
+        if self._mode_resends < OFFBOARD_RESENDS:
+            # On a lossy link the command (or the switch) may not have arrived although no ACK
+            # said no: ask again before calling it a refusal.
+            self._mode_resends += 1
+            self._ask(self.link.set_mode, OFFBOARD, OFFBOARD_RETRIES)
+            return None
+        raise _Stop(ExitReason.REFUSED, f"OFFBOARD was sent (accepted, or its ACK lost) but the HEARTBEAT shows "
+                    f"{st.mode.name} ({'armed' if st.armed else 'disarmed'}); check that "
+                    "setpoints reach the vehicle")
+
+    def _takeoff(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """The climb, then settle_s at the top; then track."""
+        if s.vehicle_time_s - self._phase_t0 < self._takeoff_path.duration_s + self.fc.settle_s:
+            return None
+        return Phase.TRACK
+
+    def _track(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """The trajectory, then settle_s at its end; then land from there."""
+        path = self._track_path
+        if s.vehicle_time_s - self._phase_t0 < path.duration_s + self.fc.settle_s:
+            return None
+        return self._plan_landing(path.sample(path.duration_s).position_ned_m)
+
+    def _land(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """Our descent, then (a vehicle with a land detector) the handover to its AUTO.LAND and
+        its touchdown; or our own touchdown when there is no handover."""
+        if self._handover is None and self._hand_over_landing and (
+                s.vehicle_time_s - self._phase_t0 >= self._land_path.duration_s):
+            self._handover = "pending"
+            self._ask(self.link.land, 2)
+            return None
+        if self._handover == "pending":
+            return self._handing_over(s, st)
+        if self._handover == "done":
+            return self._landed_by_vehicle(s, st)
+        return self._own_touchdown(s, st)
+
+    def _touchdown(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """Idle on the ground until the vehicle's land detector says landed; then disarm."""
+        wall = self._wall_in_phase()
+        if st.landed_state is None:
+            agreed = wall >= IDLE_AFTER_TOUCHDOWN_S      # a vehicle without a land detector report
+        else:
+            agreed = st.landed_state == LANDED_STATE_ON_GROUND
+        if not st.armed:
+            self._say("disarmed", "landed; the vehicle disarmed by itself")
+            self.result.touchdown["disarm"] = "by the vehicle"
+            return Phase.DONE
+        if not (agreed or wall >= LAND_DETECT_TIMEOUT_S):
+            return None
+        self.result.touchdown["land_detector_s"] = wall if agreed else None
+        if not agreed:
+            self._say("warning", f"the vehicle's land detector has not said landed {LAND_DETECT_TIMEOUT_S:g} s "
+                      "after touchdown; asking to disarm anyway (it decides)")
+        self._disarm_refusals = 0
+        self._disarm_next = 0.0
+        return Phase.DISARM
+
+    def _disarm(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """Disarm, asked again while the vehicle refuses; never forced unless --force-disarm."""
+        now = time.monotonic()
+        res = self._done()
+        if res is not None and not res.ok and res.result is not None:
+            self._disarm_refusals += 1
+            said = f" ({st.last_text})" if st.last_text else ""
+            self._event("warning", f"disarm refused: {res.describe()}{said}")
+        if not st.armed:
+            self._say("disarmed", "landed and disarmed")
+            self.result.touchdown.setdefault("disarm", "accepted")
+            self.result.touchdown["disarm_refusals"] = self._disarm_refusals
+            return Phase.DONE
+        if now - self._phase_wall0 > DISARM_TIMEOUT_S:
+            if self.force_disarm and self.result.touchdown.get("disarm") != "FORCED":
+                self._say("warning", "FORCED DISARM (--force-disarm): overriding the vehicle's refusal "
+                          f"({self._disarm_refusals} times: {st.last_text or 'not landed'})")
+                self.result.touchdown["disarm"] = "FORCED"
+                self._submit(self.link.arm, False, True)
+                self._phase_wall0 = now - DISARM_TIMEOUT_S + 2 * CONFIRM_TIMEOUT_S
+                return None
+            raise _Stop(ExitReason.REFUSED, f"the vehicle refused to disarm for {DISARM_TIMEOUT_S:g} s "
+                        f"({st.last_text or 'no reason given'}); it is idle on the ground. Disarm it from "
+                        "the ground station, or run with --force-disarm to override its safety check")
+        if self._future is None and now >= self._disarm_next:
+            self._disarm_next = now + DISARM_RETRY_S
+            self._submit(self.link.arm, False, False, 1)
+        return None
+
+    # --- what the phases share ---------------------------------------------------------------------
 
     def _submit(self, fn, *args) -> None:
         self._future = self._pool.submit(fn, *args)
+
+    def _ask(self, fn, *args) -> None:
+        """A command for the phase to wait on: its answer first, then the HEARTBEAT's confirmation."""
+        self._submit(fn, *args)
+        self._confirm_deadline = math.inf
 
     def _done(self) -> CommandResult | None:
         f = self._future
@@ -516,6 +715,17 @@ class Flight:
             return None
         self._future = None
         return f.result()
+
+    def _answered(self, doing: str) -> bool:
+        """The command :meth:`_ask` sent has come back, not refused (no ACK at all is not a
+        refusal: a lossy link may eat it); from then the HEARTBEAT has CONFIRM_TIMEOUT_S to show
+        it done. A refusal raises _Stop, saying why."""
+        res = self._done()
+        if res is not None:
+            if not res.ok and res.result is not None:
+                self._refused(res, doing)
+            self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
+        return self._confirm_deadline < math.inf
 
     def _arm_until_accepted(self) -> CommandResult:
         """Arm, retrying while the vehicle says "temporarily rejected" (estimator settling) and
@@ -547,72 +757,6 @@ class Flight:
             said += f"; its checks: {'; '.join(checks)}"
         raise _Stop(ExitReason.REFUSED, f"{doing}: {res.describe()}{said}")
 
-    def _advance(self, s: StateSample, st) -> None:
-        """Phase transitions; runs every step after its setpoint has left, and so decides what the
-        next state's setpoint will be (idle or the controller's, or none: a failsafe)."""
-        fc, t_v = self.fc, s.vehicle_time_s
-        ph = self._phase
-        wall_in_phase = time.monotonic() - self._phase_wall0
-        if ph is Phase.PRESTREAM:
-            if wall_in_phase >= fc.pre_stream_s:
-                self._measure_state_rate()
-                self._enter(Phase.ARM, t_v)
-                self._submit(self._arm_until_accepted)
-                self._confirm_deadline = math.inf
-        elif ph is Phase.ARM:
-            res = self._done()
-            if res is not None:
-                # No ACK at all (a lossy link may eat it) is not a refusal: the HEARTBEAT decides.
-                if not res.ok and res.result is not None:
-                    self._refused(res, "arming")
-                self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
-            if self._confirm_deadline < math.inf:
-                if st.armed:
-                    self._say("armed", "armed")
-                    self._enter(Phase.OFFBOARD, t_v)
-                    self._submit(self.link.set_mode, OFFBOARD, OFFBOARD_RETRIES)
-                    self._mode_resends = 0
-                    self._confirm_deadline = math.inf
-                elif time.monotonic() > self._confirm_deadline:
-                    raise _Stop(ExitReason.REFUSED, "arming was sent (accepted, or its ACK lost) but the HEARTBEAT never "
-                                "showed the vehicle armed; check the vehicle's pre-arm state")
-        elif ph is Phase.OFFBOARD:
-            res = self._done()
-            if res is not None:
-                if not res.ok and res.result is not None:
-                    self._refused(res, "switching to OFFBOARD")
-                self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
-            if self._confirm_deadline < math.inf:
-                if st.mode == OFFBOARD and st.armed:
-                    self._say("mode", "in OFFBOARD, taking off")
-                    self.controller.reset(on_ground=True)
-                    self._enter(Phase.TAKEOFF, t_v)
-                elif time.monotonic() > self._confirm_deadline and self._mode_resends < OFFBOARD_RESENDS:
-                    # On a lossy link the command (or the switch) may not have arrived although
-                    # no ACK said no: ask again before calling it a refusal.
-                    self._mode_resends += 1
-                    self._submit(self.link.set_mode, OFFBOARD, OFFBOARD_RETRIES)
-                    self._confirm_deadline = math.inf
-                elif time.monotonic() > self._confirm_deadline:
-                    raise _Stop(ExitReason.REFUSED, f"OFFBOARD was sent (accepted, or its ACK lost) but the HEARTBEAT shows "
-                                f"{st.mode.name} ({'armed' if st.armed else 'disarmed'}); check that "
-                                "setpoints reach the vehicle")
-        elif ph in COMMANDING:
-            self._check_mode(st, ph)
-            t = t_v - self._phase_t0
-            if ph is Phase.TAKEOFF and t >= self._takeoff.duration_s + fc.settle_s:
-                self._enter(Phase.TRACK, t_v)
-                self._say("track", f"tracking {self.trajectory_spec} ({self._trajectory.duration_s:.1f} s)")
-            elif ph is Phase.TRACK and t >= self._trajectory.duration_s + fc.settle_s:
-                end = self._trajectory.sample(self._trajectory.duration_s)
-                self._start_landing(end.position_ned_m, t_v)
-            elif ph is Phase.LAND:
-                self._landing(s, st, t_v, t)
-            elif ph is Phase.TOUCHDOWN:
-                self._await_land_detector(st, t_v)
-            elif ph is Phase.DISARM:
-                self._disarm_with_consent(st, t_v)
-
     def _measure_state_rate(self) -> None:
         """The state rate that arrived during prestream (vehicle clock); when it is short of the
         asked rate, say so and run the loop on each state as it comes instead of on ticks that
@@ -628,105 +772,7 @@ class Flight:
         self.result.state_rate = {"asked_hz": self.rate_hz, "received_hz": None if not math.isfinite(got) else got,
                                   "loop": loop}
 
-    def _await_land_detector(self, st, t_v: float) -> None:
-        """Idle on the ground until the vehicle's land detector says landed, then disarm."""
-        wall = time.monotonic() - self._phase_wall0
-        if st.landed_state is None:
-            agreed = wall >= IDLE_AFTER_TOUCHDOWN_S      # a vehicle without a land detector report
-        else:
-            agreed = st.landed_state == LANDED_STATE_ON_GROUND
-        if not st.armed:
-            self._say("disarmed", "landed; the vehicle disarmed by itself")
-            self.result.touchdown["disarm"] = "by the vehicle"
-            self._finish_landed(t_v)
-        elif agreed or wall >= LAND_DETECT_TIMEOUT_S:
-            self.result.touchdown["land_detector_s"] = wall if agreed else None
-            if not agreed:
-                self._say("warning", f"the vehicle's land detector has not said landed {LAND_DETECT_TIMEOUT_S:g} s "
-                          "after touchdown; asking to disarm anyway (it decides)")
-            self._enter(Phase.DISARM, t_v)
-            self._disarm_refusals = 0
-            self._disarm_next = 0.0
-
-    def _disarm_with_consent(self, st, t_v: float) -> None:
-        """Disarm, asked again while the vehicle refuses; never forced unless --force-disarm."""
-        now = time.monotonic()
-        res = self._done()
-        if res is not None and not res.ok and res.result is not None:
-            self._disarm_refusals += 1
-            said = f" ({st.last_text})" if st.last_text else ""
-            self._event("warning", f"disarm refused: {res.describe()}{said}")
-        if not st.armed:
-            self._say("disarmed", "landed and disarmed")
-            self.result.touchdown.setdefault("disarm", "accepted")
-            self.result.touchdown["disarm_refusals"] = self._disarm_refusals
-            self._finish_landed(t_v)
-            return
-        if now - self._phase_wall0 > DISARM_TIMEOUT_S:
-            if self.force_disarm and self.result.touchdown.get("disarm") != "FORCED":
-                self._say("warning", "FORCED DISARM (--force-disarm): overriding the vehicle's refusal "
-                          f"({self._disarm_refusals} times: {st.last_text or 'not landed'})")
-                self.result.touchdown["disarm"] = "FORCED"
-                self._submit(self.link.arm, False, True)
-                self._phase_wall0 = now - DISARM_TIMEOUT_S + 2 * CONFIRM_TIMEOUT_S
-                return
-            raise _Stop(ExitReason.REFUSED, f"the vehicle refused to disarm for {DISARM_TIMEOUT_S:g} s "
-                        f"({st.last_text or 'no reason given'}); it is idle on the ground. Disarm it from "
-                        "the ground station, or run with --force-disarm to override its safety check")
-        if self._future is None and now >= self._disarm_next:
-            self._disarm_next = now + DISARM_RETRY_S
-            self._submit(self.link.arm, False, False, 1)
-
-    def _finish_landed(self, t_v: float) -> None:
-        self._enter(Phase.DONE, t_v)
-        if self._interrupted:
-            raise _Stop(ExitReason.INTERRUPTED, "landed and disarmed after the interrupt")
-
-    def _landing(self, s: StateSample, st, t_v: float, t: float) -> None:
-        """LAND: our descent, then (a vehicle with a land detector) the handover to its AUTO.LAND
-        and its touchdown; or our own touchdown when there is no handover."""
-        if self._handover is None and self._hand_over_landing and t >= self._land_traj.duration_s:
-            self._handover = "pending"
-            self._submit(self.link.land, 2)
-            self._confirm_deadline = math.inf
-        elif self._handover == "pending":
-            res = self._done()
-            if res is not None:
-                if not res.ok and res.result is not None:
-                    self._own_landing(s, t_v, f"the vehicle refused AUTO.LAND ({res.describe()})")
-                    return
-                self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
-            if st.mode == LAND_MODE:            # (a quick vehicle may already have landed and disarmed)
-                self._handover = "done"
-                self._handover_wall = time.monotonic()
-                self.result.touchdown["handover_height_m"] = float(self._home.position_ned_m[2] - s.state.position_ned_m[2])
-                self._say("land", f"handed the last {self.result.touchdown['handover_height_m']:.2f} m to the "
-                          "vehicle's AUTO.LAND")
-            elif time.monotonic() > self._confirm_deadline:
-                self._own_landing(s, t_v, f"the HEARTBEAT never showed AUTO.LAND (it shows {st.mode.name})")
-        elif self._handover == "done":
-            if st.landed_state == LANDED_STATE_ON_GROUND or not st.armed:
-                self.result.touchdown.update({"by": "the vehicle's land detector (AUTO.LAND)",
-                                              "height_m": float(self._home.position_ned_m[2] - s.state.position_ned_m[2]),
-                                              "landed_state": st.landed_state})
-                self._say("touchdown", "touchdown (the vehicle's land detector)")
-                self._enter(Phase.TOUCHDOWN, t_v)
-            elif time.monotonic() - self._handover_wall > LAND_BY_VEHICLE_TIMEOUT_S:
-                raise _Stop(ExitReason.REFUSED, f"the vehicle's AUTO.LAND has not landed in {LAND_BY_VEHICLE_TIMEOUT_S:g} s "
-                            f"(landed_state {st.landed_state}); take over from the ground station")
-        else:
-            self._detect_touchdown(s, st, t_v)
-
-    def _own_landing(self, s: StateSample, t_v: float, why: str) -> None:
-        """The handover failed (``why``): land under our control from here into the ground."""
-        self._handover = "refused"
-        self._say("warning", f"{why}: landing under offboard's control")
-        ground = float(self._home.position_ned_m[2]) + LAND_BELOW_GROUND_M
-        self._land_traj = traj_mod.land(self._ref.position_ned_m, ground, self.fc.land_speed_m_s, self._ref.yaw_rad)
-        self._touch_t = None
-        self._enter(Phase.LAND, t_v)
-
-    def _check_mode(self, st, ph: Phase) -> None:
+    def _check_mode(self, st: VehicleStatus, ph: Phase) -> None:
         if ph in (Phase.TOUCHDOWN, Phase.DISARM):
             return      # the vehicle may disarm by itself once it detects the landing
         if ph is Phase.LAND and (self._handover == "pending" and (st.mode == OFFBOARD and st.armed
@@ -738,26 +784,67 @@ class Flight:
                         f"the vehicle is now in {st.mode.name}, {'armed' if st.armed else 'disarmed'} "
                         f"during {ph.value}; not fighting it: stopped commanding")
 
-    def _start_landing(self, from_ned_m: np.ndarray, t_v: float, brake: Brake | None = None) -> None:
+    # --- the landing ---------------------------------------------------------------------------------
+
+    def _plan_landing(self, from_ned_m: np.ndarray, brake: Brake | None = None) -> Phase:
+        """The descent from ``from_ned_m`` (after ``brake``, when given): to the handover height
+        when the vehicle has a land detector, else into the ground. Returns LAND."""
         st = self.link.status()
         # A vehicle with a land detector lands the last metres itself (see LAND_HANDOVER_M).
         self._hand_over_landing = st is not None and st.landed_state is not None
         ground = float(self._home.position_ned_m[2]) + (
             -LAND_HANDOVER_M if self._hand_over_landing else LAND_BELOW_GROUND_M)
+        start = brake.sample(brake.duration_s).position_ned_m if brake is not None else from_ned_m
         if self._hand_over_landing:      # never climb to hand over (NED: down is +z)
-            start = brake.sample(brake.duration_s).position_ned_m if brake is not None else from_ned_m
             ground = max(ground, float(start[2]))
-        yaw = float(self._trajectory.sample(0.0).yaw_rad)
-        if brake is not None:
-            stop = brake.sample(brake.duration_s).position_ned_m
-            self._land_traj = Then(brake, traj_mod.land(stop, ground, self.fc.land_speed_m_s, yaw))
-        else:
-            self._land_traj = traj_mod.land(from_ned_m, ground, self.fc.land_speed_m_s, yaw)
+        yaw = float(self._track_path.sample(0.0).yaw_rad)
+        descent = traj_mod.land(start, ground, self.fc.land_speed_m_s, yaw)
+        self._land_path = Then(brake, descent) if brake is not None else descent
         self._touch_t = None
-        self._enter(Phase.LAND, t_v)
-        self._say("land", "landing")
+        return Phase.LAND
 
-    def _detect_touchdown(self, s: StateSample, st, t_v: float) -> None:
+    def _handing_over(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """AUTO.LAND asked: its answer, then the HEARTBEAT showing it; else we land ourselves."""
+        res = self._done()
+        if res is not None:
+            if not res.ok and res.result is not None:
+                return self._own_landing(f"the vehicle refused AUTO.LAND ({res.describe()})")
+            self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
+        if st.mode == LAND_MODE:            # (a quick vehicle may already have landed and disarmed)
+            self._handover = "done"
+            self._handover_wall = time.monotonic()
+            self.result.touchdown["handover_height_m"] = float(self._home.position_ned_m[2] - s.state.position_ned_m[2])
+            self._say("land", f"handed the last {self.result.touchdown['handover_height_m']:.2f} m to the "
+                      "vehicle's AUTO.LAND")
+        elif time.monotonic() > self._confirm_deadline:
+            return self._own_landing(f"the HEARTBEAT never showed AUTO.LAND (it shows {st.mode.name})")
+        return None
+
+    def _landed_by_vehicle(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """The vehicle's AUTO.LAND lands it: touchdown when its land detector says so."""
+        if st.landed_state == LANDED_STATE_ON_GROUND or not st.armed:
+            self.result.touchdown.update({"by": "the vehicle's land detector (AUTO.LAND)",
+                                          "height_m": float(self._home.position_ned_m[2] - s.state.position_ned_m[2]),
+                                          "landed_state": st.landed_state})
+            self._say("touchdown", "touchdown (the vehicle's land detector)")
+            return Phase.TOUCHDOWN
+        if time.monotonic() - self._handover_wall > LAND_BY_VEHICLE_TIMEOUT_S:
+            raise _Stop(ExitReason.REFUSED, f"the vehicle's AUTO.LAND has not landed in {LAND_BY_VEHICLE_TIMEOUT_S:g} s "
+                        f"(landed_state {st.landed_state}); take over from the ground station")
+        return None
+
+    def _own_landing(self, why: str) -> Phase:
+        """The handover failed (``why``): land under our control from here into the ground."""
+        self._handover = "refused"
+        self._say("warning", f"{why}: landing under offboard's control")
+        ground = float(self._home.position_ned_m[2]) + LAND_BELOW_GROUND_M
+        self._land_path = traj_mod.land(self._ref.position_ned_m, ground, self.fc.land_speed_m_s, self._ref.yaw_rad)
+        self._touch_t = None
+        return Phase.LAND
+
+    def _own_touchdown(self, s: StateSample, st: VehicleStatus) -> Phase | None:
+        """Ground contact under our control, held TOUCHDOWN_HOLD_S (vehicle clock) in the second
+        half of the descent: the land detector, the estimate at the ground, or a stalled descent."""
         z, vz = float(s.state.position_ned_m[2]), float(s.state.velocity_ned_m_s[2])
         height = float(self._home.position_ned_m[2]) - z
         why = None
@@ -769,16 +856,17 @@ class Flight:
             why = "the estimate at the ground"
         elif float(self._ref.position_ned_m[2]) - z > STALL_BELOW_M and abs(vz) < STALL_SPEED_M_S:
             why = f"the descent stalled {height:.2f} m above the start by the estimate"
-        t_land = t_v - self._phase_t0
-        if why and t_land > 0.5 * self._land_traj.duration_s:
-            if self._touch_t is None:
-                self._touch_t = t_v
-            if t_v - self._touch_t >= TOUCHDOWN_HOLD_S:
-                self.result.touchdown = {"by": why, "height_m": height, "landed_state": st.landed_state}
-                self._say("touchdown", f"touchdown ({why}): idle thrust, waiting for the vehicle's land detector")
-                self._enter(Phase.TOUCHDOWN, t_v)
-        else:
+        t_v = s.vehicle_time_s
+        if not (why and t_v - self._phase_t0 > 0.5 * self._land_path.duration_s):
             self._touch_t = None
+            return None
+        if self._touch_t is None:
+            self._touch_t = t_v
+        if t_v - self._touch_t < TOUCHDOWN_HOLD_S:
+            return None
+        self.result.touchdown = {"by": why, "height_m": height, "landed_state": st.landed_state}
+        self._say("touchdown", f"touchdown ({why}): idle thrust, waiting for the vehicle's land detector")
+        return Phase.TOUCHDOWN
 
     def _on_interrupt(self, s: StateSample) -> None:
         self._interrupted = True
@@ -786,9 +874,9 @@ class Flight:
         if ph in (Phase.TAKEOFF, Phase.TRACK):
             self._say("interrupt", "interrupted: landing here (Ctrl-C again to stop at once)")
             # Stop from where the reference is going (not dead on the spot), then descend.
-            ref = self._reference(s.vehicle_time_s)
+            ref = self._path.sample(s.vehicle_time_s - self._phase_t0)
             brake = Brake(ref.position_ned_m, ref.velocity_ned_m_s, ref.yaw_rad, BRAKE_DECEL_M_S2)
-            self._start_landing(ref.position_ned_m, s.vehicle_time_s, brake)
+            self._enter(self._plan_landing(ref.position_ned_m, brake), s.vehicle_time_s)
         elif ph in (Phase.PRESTREAM, Phase.ARM, Phase.OFFBOARD):
             raise _Stop(ExitReason.INTERRUPTED, "interrupted before take-off")
         # land, touchdown, disarm: already on the way down

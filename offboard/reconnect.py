@@ -52,7 +52,7 @@ class Session:
     def request_stop(self) -> None:
         """Ctrl-C / SIGTERM: to the flight in the air, or end the wait."""
         self._stop.set()
-        if self.flight is not None and not self.flight._finished.is_set():
+        if self.flight is not None and not self.flight.finished:
             self.flight.request_stop()
 
     def run(self) -> FlightResult:

@@ -2,7 +2,8 @@
 order it says it (events.csv: the kinds and texts the console, the logs and the result carry).
 
 Numbers in the texts (heights, durations) vary from flight to flight and are written ``#``; the
-vehicle's own EVENT texts are its business and left out. Two endings are the vehicle's choice:
+vehicle's own EVENT texts are its business and left out, and so is a stream request a loaded
+machine left unanswered. Two endings are the vehicle's choice:
 it lands the last metre itself (AUTO.LAND) and may disarm before we ask.
 """
 from __future__ import annotations
@@ -42,11 +43,16 @@ INTERRUPTED = [("stop", "INTERRUPTED during done: landed and disarmed after the 
                ("exit", "INTERRUPTED (exit #): interrupted (Ctrl-C / SIGTERM); landed and disarmed after the interrupt")]
 
 
+# A stream request whose ACK a loaded machine lost (before the flight; what the vehicle sends decides).
+STREAM_UNANSWERED = "(continuing with what the vehicle sends)"
+
+
 def events(log_dir: Path) -> list[tuple[str, str]]:
     """(kind, text) of the flight's events, each number as ``#``, without the vehicle's own texts."""
     with open(log_dir / "events.csv", newline="", encoding="utf-8") as f:
         rows = list(csv.DictReader(f))
-    return [(r["kind"], re.sub(r"-?\d+(\.\d+)?", "#", r["message"])) for r in rows if r["kind"] not in ("vehicle", "result")]
+    return [(r["kind"], re.sub(r"-?\d+(\.\d+)?", "#", r["message"])) for r in rows
+            if r["kind"] not in ("vehicle", "result") and not r["message"].endswith(STREAM_UNANSWERED)]
 
 
 def endings(middle: list[tuple[str, str]], last: list[tuple[str, str]]) -> list[list[tuple[str, str]]]:

@@ -278,12 +278,11 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
         link_kwargs.pop("signing_key", None)
 
         def make_flight(connected: bool) -> Flight:
-            f = Flight(link, setup.controller, setup.fc, setup.trajectory, setup.rate_hz,
-                       sync_state=sync_state, log=log,
-                       trajectory_options=setup.fc.options_for(setup.trajectory), echo=echo,
-                       connected=connected, force_disarm=setup.force_disarm)
-            f._t_wall0 = t_log0     # one time base in events.csv across reconnects
-            return f
+            return Flight(link, setup.controller, setup.fc, setup.trajectory, setup.rate_hz,
+                          sync_state=sync_state, log=log,
+                          trajectory_options=setup.fc.options_for(setup.trajectory), echo=echo,
+                          connected=connected, force_disarm=setup.force_disarm,
+                          t0_s=t_log0)     # one time base in events.csv across reconnects
 
         session = Session(link, make_flight, reconnect, reconnect_wait_s, say)
         old = {}
