@@ -404,61 +404,14 @@ class Flight:
     # --- the loop ----------------------------------------------------------------------------------
 
     def _loop(self, first: StateSample) -> None:
-        """Every fresh state: its setpoint computed and sent (nothing else between the state and
-        the wire), then the vehicle's HEARTBEAT, the envelope and the log, then the phase's step."""
-        ctl, link = self.controller, self.link
+        """From ``first`` to DONE, or a failsafe (_Stop, after :meth:`_failsafe`)."""
         self._pacer = None if self.sync_state else Pacer(self.rate_hz, spin_s=self.fc.busy_poll_us * 1e-6)
         self._ground_pacer = Pacer(self.rate_hz)
         self._rate_probe = [0, first.vehicle_time_s, first.vehicle_time_s]
-        mark = None
-        last_tv = first.vehicle_time_s
         self._enter(Phase.PRESTREAM, first.vehicle_time_s)
         try:
             with GarbageOffPath() as garbage:
-                while True:
-                    garbage.collect()
-                    s = self._next_state(self._pacer, mark)
-                    if s is None:
-                        continue
-                    mark = s.mark
-                    t0 = time.perf_counter()
-                    t_v = s.vehicle_time_s
-                    dt = min(max(t_v - last_tv, 0.0), 0.1)
-                    last_tv = t_v
-                    state = s.state
-                    airborne = self._phase in AIRBORNE
-                    if airborne:
-                        ref = self._path.sample(t_v - self._phase_t0)
-                        try:
-                            sp = ctl.command(state, ref, dt)
-                        except ControllerError as e:
-                            raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
-                    elif self._phase in (Phase.TOUCHDOWN, Phase.DISARM) and self.mode == "attitude":
-                        # On the ground: zero thrust and the attitude it has, so nothing is corrected
-                        # against the ground (a level command on a slope tips it).
-                        ref = None
-                        sp = AttitudeSetpoint(thrust=0.0, attitude_quat=np.array(state.attitude_quat, dtype=float))
-                    else:
-                        ref = None
-                        sp = idle_setpoint(self.mode, state.euler_rad[2])
-                    t1 = time.perf_counter()
-                    try:
-                        link.send_setpoint(sp, int(round(t_v * 1000)))
-                    except NotFiniteSetpoint as e:
-                        raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
-                    except (LinkError, OSError) as e:
-                        raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
-                    t2 = time.perf_counter()
-                    # From here on the step is off the state->setpoint path. A failsafe found here
-                    # stops commanding before the next state is read, one setpoint later than a
-                    # test before the send would have.
-                    st = self._vehicle_status()
-                    self._check_and_log(s, ref, sp, airborne, t1 - t0, t2 - t1)
-                    if self._stop_requests and not self._interrupted:
-                        self._on_interrupt(s)
-                    self._advance(s, st)
-                    if self._phase is Phase.DONE:
-                        return
+                self._steps_until_done(first.vehicle_time_s, garbage)
         except _Stop as stop:
             self._failsafe(stop)
             raise
@@ -466,6 +419,56 @@ class Flight:
             if self._track_n:
                 self.result.track_rms_m = math.sqrt(self._track_sq_err_m2 / self._track_n)
                 self.result.track_max_m = self._track_max_m
+
+    def _steps_until_done(self, last_tv: float, garbage: GarbageOffPath) -> None:
+        """Every fresh state: its setpoint computed and sent (nothing else between the state and
+        the wire), then the vehicle's HEARTBEAT, the envelope and the log, then the phase's step."""
+        ctl, link = self.controller, self.link
+        mark = None
+        while True:
+            garbage.collect()
+            s = self._next_state(self._pacer, mark)
+            if s is None:
+                continue
+            mark = s.mark
+            t0 = time.perf_counter()
+            t_v = s.vehicle_time_s
+            dt = min(max(t_v - last_tv, 0.0), 0.1)
+            last_tv = t_v
+            state = s.state
+            airborne = self._phase in AIRBORNE
+            if airborne:
+                ref = self._path.sample(t_v - self._phase_t0)
+                try:
+                    sp = ctl.command(state, ref, dt)
+                except ControllerError as e:
+                    raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+            elif self._phase in (Phase.TOUCHDOWN, Phase.DISARM) and self.mode == "attitude":
+                # On the ground: zero thrust and the attitude it has, so nothing is corrected
+                # against the ground (a level command on a slope tips it).
+                ref = None
+                sp = AttitudeSetpoint(thrust=0.0, attitude_quat=np.array(state.attitude_quat, dtype=float))
+            else:
+                ref = None
+                sp = idle_setpoint(self.mode, state.euler_rad[2])
+            t1 = time.perf_counter()
+            try:
+                link.send_setpoint(sp, int(round(t_v * 1000)))
+            except NotFiniteSetpoint as e:
+                raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+            except (LinkError, OSError) as e:
+                raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
+            t2 = time.perf_counter()
+            # From here on the step is off the state->setpoint path. A failsafe found here
+            # stops commanding before the next state is read, one setpoint later than a
+            # test before the send would have.
+            st = self._vehicle_status()
+            self._check_and_log(s, ref, sp, airborne, t1 - t0, t2 - t1)
+            if self._stop_requests and not self._interrupted:
+                self._on_interrupt(s)
+            self._advance(s, st)
+            if self._phase is Phase.DONE:
+                return
 
     def _next_state(self, pacer: Pacer | None, mark) -> StateSample | None:
         """A state fresher than ``mark``; None when there is none yet but the last is not stale.
