@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import re
 import threading
 from pathlib import Path
@@ -71,33 +72,69 @@ def test_each_phase_says_the_same_on_a_whole_flight(tmp_path):
     assert events(tmp_path / "log") in endings(UP_TO_TOUCHDOWN, COMPLETE)
 
 
-def test_an_interrupt_in_track_brakes_lands_and_says_so(tmp_path):
-    """A first stop request while tracking: the brake-then-descend landing (trajectory.Brake,
-    trajectory.Then), the rest of the landing as on a whole flight, exit INTERRUPTED."""
+class WithoutLandDetector:
+    """The link, but the vehicle's status never carries a landed state (a vehicle that sends no
+    EXTENDED_SYS_STATE): offboard lands it into the ground under its own control."""
+
+    def __init__(self, link):
+        self._link = link
+
+    def __getattr__(self, name):
+        return getattr(self._link, name)
+
+    def status(self):
+        st = self._link.status()
+        return None if st is None else dataclasses.replace(st, landed_state=None)
+
+
+def fly_in_thread(tmp_path: Path, hover_s: float, wrap=lambda link: link, in_track=None):
+    """A rates-mode hover on sim-bridge flown by a Flight in a thread; ``in_track(flight)`` runs
+    once it tracks. Returns the FlightResult and the log folder."""
     from offboard.cli.run import setup_flight
-    cfg = quick_config(tmp_path, options={"hover": {"duration_s": 60.0}})
+    cfg = quick_config(tmp_path, options={"hover": {"duration_s": hover_s}})
     setup = setup_flight(argparse.Namespace(config=str(cfg), mode="rates", trajectory="hover", rate_hz=None))
     port = free_udp_port()
     sim = Sim(cfg, port, log_path=tmp_path / "sim.log")
     log_dir = tmp_path / "log"
     log = FlightLog(log_dir, controller=setup.controller)
     link = open_link("pymavlink", f"udpin:127.0.0.1:{port}", on_frame=log.record_mavlink)
-    flight = Flight(link, setup.controller, setup.fc, "hover", setup.rate_hz, sync_state=True, log=log,
+    flight = Flight(wrap(link), setup.controller, setup.fc, "hover", setup.rate_hz, sync_state=True, log=log,
                     trajectory_options=setup.fc.options_for("hover"), echo=lambda s: None)
     box = {}
     th = threading.Thread(target=lambda: box.update(r=flight.run()))
     th.start()
     try:
-        assert wait_phase(log_dir, "track", 90.0)
-        flight.request_stop()
-        th.join(90.0)
+        if in_track is not None:
+            assert wait_phase(log_dir, "track", 90.0)
+            in_track(flight)
+        th.join(120.0)
         assert not th.is_alive()
     finally:
         link.close()
         log.close()
         sim.stop()
-    assert box["r"].reason is ExitReason.INTERRUPTED, box["r"].detail
+    return box["r"], log_dir
+
+
+def test_an_interrupt_in_track_brakes_lands_and_says_so(tmp_path):
+    """A first stop request while tracking: the brake-then-descend landing (trajectory.Brake,
+    trajectory.Then), the rest of the landing as on a whole flight, exit INTERRUPTED."""
+    r, log_dir = fly_in_thread(tmp_path, 60.0, in_track=lambda flight: flight.request_stop())
+    assert r.reason is ExitReason.INTERRUPTED, r.detail
     before = UP_TO_TOUCHDOWN[:UP_TO_TOUCHDOWN.index(("phase", "land"))]
     middle = (before + [("interrupt", "interrupted: landing here (Ctrl-C again to stop at once)")]
               + UP_TO_TOUCHDOWN[len(before):])
     assert events(log_dir) in endings(middle, INTERRUPTED)
+
+
+def test_without_a_land_detector_offboard_lands_it_and_asks_to_disarm(tmp_path):
+    """No landed state from the vehicle: no handover, our descent into the ground, our touchdown
+    (the estimate at the ground, or the stalled descent), idle, then disarm asked."""
+    r, log_dir = fly_in_thread(tmp_path, 2.0, wrap=WithoutLandDetector)
+    assert r.reason is ExitReason.COMPLETE, r.detail
+    before = UP_TO_TOUCHDOWN[:UP_TO_TOUCHDOWN.index(("land", "landing")) + 1]
+    ours = [before + [("touchdown", f"touchdown ({why}): idle thrust, waiting for the vehicle's land detector"),
+                      ("phase", "touchdown")]
+            for why in ("the estimate at the ground", "the descent stalled # m above the start by the estimate")]
+    assert any(events(log_dir) in endings(middle, COMPLETE) for middle in ours)
+    assert r.touchdown["disarm"] in ("accepted", "by the vehicle") and "handover_height_m" not in r.touchdown
