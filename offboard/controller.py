@@ -39,7 +39,7 @@ from .estimate import EstimateConditioner
 from .hover_thrust import HoverThrustEstimator
 from .frames import euler_to_quat, quat_to_euler
 from .model import Mixer, allocation_matrix, max_collective_n, max_torques
-from .state import MODES, AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint, VehicleState
+from .state import MODES, SETPOINT_TYPES, AttitudeSetpoint, RatesSetpoint, Setpoint, ThrustTorqueSetpoint, VehicleState
 from .trajectory import Reference
 
 # Every quantity an error vector can hold, in this order; a design picks its states from it.
@@ -49,11 +49,7 @@ UNITS = {"x": "m", "y": "m", "z": "m", "phi": "rad", "theta": "rad", "psi": "rad
          "int_x": "m_s", "int_y": "m_s", "int_z": "m_s", "int_psi": "rad_s",
          "T": "n", "Mx": "n_m", "My": "n_m", "Mz": "n_m"}
 # Wire fields of each mode's setpoint, in the order StepInfo.setpoint holds them.
-SETPOINT_FIELDS = {
-    "thrust-torque": ("thrust", "roll", "pitch", "yaw"),
-    "rates": ("thrust", "roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s"),
-    "attitude": ("thrust", "qw", "qx", "qy", "qz"),
-}
+SETPOINT_FIELDS = {mode: cls.FIELDS for mode, cls in SETPOINT_TYPES.items()}
 # Share of max tilt the position error alone may ask for at rest; velocity and feedforward need
 # the rest.
 POSITION_TILT_SHARE = 0.7
