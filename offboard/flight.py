@@ -254,7 +254,8 @@ class Flight:
         # Pacing: the loop's timer (None: on each state as it arrives) and the ground phases' one.
         self._pacer: Pacer | None = None
         self._ground_pacer: Pacer | None = None
-        self._rate_probe = [0, 0.0, 0.0]          # prestream: states, first and last vehicle time (s)
+        # prestream: position updates received (first, last count) and their vehicle times (s)
+        self._rate_probe = [0, 0, 0.0, 0.0]
         # What the phases keep between steps.
         self._confirm_deadline = math.inf         # wall s by which the HEARTBEAT must confirm a command
         self._mode_resends = 0
@@ -407,7 +408,7 @@ class Flight:
         """From ``first`` to DONE, or a failsafe (_Stop, after :meth:`_failsafe`)."""
         self._pacer = None if self.sync_state else Pacer(self.rate_hz, spin_s=self.fc.busy_poll_us * 1e-6)
         self._ground_pacer = Pacer(self.rate_hz)
-        self._rate_probe = [0, first.vehicle_time_s, first.vehicle_time_s]
+        self._rate_probe = [first.mark[1], first.mark[1], first.vehicle_time_s, first.vehicle_time_s]
         self._enter(Phase.PRESTREAM, first.vehicle_time_s)
         try:
             with GarbageOffPath() as garbage:
@@ -582,9 +583,10 @@ class Flight:
 
     def _prestream(self, s: StateSample, st: VehicleStatus) -> Phase | None:
         """Idle setpoints for pre_stream_s (wall), the arriving state rate measured; then arm."""
+        # What arrived (the assembler's count of position updates), not what the loop took: a
+        # loop starved of CPU must not read as a vehicle that streams slowly.
         probe = self._rate_probe
-        probe[0] += 1
-        probe[2] = s.vehicle_time_s
+        probe[1], probe[3] = s.mark[1], s.vehicle_time_s
         if self._wall_in_phase() < self.fc.pre_stream_s:
             return None
         self._measure_state_rate()
@@ -764,8 +766,8 @@ class Flight:
         """The state rate that arrived during prestream (vehicle clock); when it is short of the
         asked rate, say so and run the loop on each state as it comes instead of on ticks that
         would find none."""
-        n, t0, t1 = self._rate_probe
-        got = (n - 1) / (t1 - t0) if n > 1 and t1 > t0 else math.nan
+        n0, n1, t0, t1 = self._rate_probe
+        got = (n1 - n0) / (t1 - t0) if n1 > n0 and t1 > t0 else math.nan
         loop = "state" if self._pacer is None else "timer"
         if math.isfinite(got) and got < STATE_RATE_SHORT * self.rate_hz and self._pacer is not None:
             self._pacer = None
