@@ -79,15 +79,6 @@ def test_arrival_clock_polls_only_around_the_next_state():
     assert c.polling(0.0095, 0.002)                     # wider than a period: all the time while it streams
 
 
-def test_the_default_window_polls_shortly_around_the_next_state_and_sleeps_otherwise():
-    c = ArrivalClock()
-    for k in range(10):
-        c.observe(k * 0.001)                            # next due at 10 ms
-    assert c.polling(0.00991, 100e-6, 100e-6) and c.polling(0.01009, 100e-6, 100e-6)
-    assert not c.polling(0.0102, 100e-6, 100e-6)        # 200 µs late: sleep until it comes
-    assert not c.polling(0.0098, 100e-6, 100e-6)        # too early
-
-
 def test_the_alarm_learns_how_late_sleeps_return_and_rings_that_much_earlier():
     c = ArrivalClock()
     assert c.alarm_s(100e-6) == -math.inf               # period unknown: no alarm, sleep until data

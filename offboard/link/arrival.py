@@ -19,10 +19,6 @@ MAX_STREAM_PERIOD_S = 0.1
 PERIOD_SMOOTHING = 0.05
 # How far a state taken later than predicted moves the prediction (ArrivalClock.observe).
 LATE_SMOOTHING = 0.05
-# The default wait's poll window (s): from this long before a state is due until this long
-# after. At 1 kHz that is about a fifth of a core (2 x 100 µs a period, less when states come
-# on time), and it takes the wake-up off the path of every state that comes within it.
-WAKE_WINDOW_S = 100e-6
 # How late a timed sleep returns is learnt (running average, s) and the sleep ends that much
 # earlier, within these bounds.
 WAKE_LATE_SMOOTHING = 0.1
@@ -80,13 +76,13 @@ class ArrivalClock:
             return -math.inf
         return self.due_s + self.period_s
 
-    def polling(self, now_s: float, before_s: float, after_s: float | None = None) -> bool:
-        """Whether a wait should poll at ``now_s``: from ``before_s`` before the next state is
-        due until ``after_s`` after it (default: one period). Outside that (the period not known
-        yet, or the state late: lost, or the vehicle gone) it should sleep until a datagram
-        comes, so a dead link does not spin a core."""
+    def polling(self, now_s: float, before_s: float) -> bool:
+        """Whether a busy-polling wait should poll at ``now_s``: from ``before_s`` before the
+        next state is due until one period after it. Outside that (the period not known yet, or
+        the state late by a whole period: lost, or the vehicle gone) it should sleep until a
+        datagram comes, so a dead link does not spin a core."""
         nxt = self.next_s()
-        return nxt - before_s <= now_s <= nxt + ((self.period_s or 0.0) if after_s is None else after_s)
+        return nxt - before_s <= now_s <= nxt + (self.period_s or 0.0)
 
     def alarm_s(self, before_s: float) -> float:
         """When a wait that polls from ``before_s`` before the next state should wake from its

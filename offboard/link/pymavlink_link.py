@@ -11,7 +11,7 @@ import math
 import time
 
 from ..state import Setpoint
-from .arrival import WAKE_WINDOW_S, ArrivalClock, spin_yield
+from .arrival import ArrivalClock, spin_yield
 from .assembler import StateSample
 from .core import LinkCore
 from .encode import encode_setpoint, setpoint_frame
@@ -23,7 +23,7 @@ class PymavlinkLink(LinkCore):
     def __init__(self, url: str, on_frame=None, busy_poll_s: float = 0.0, **transport_kwargs):
         super().__init__(url, on_frame=on_frame, **transport_kwargs)
         # Busy polling (see wait_fresh): poll the socket without sleeping from this long (s)
-        # before each state is due until a period after; 0: only the short default window.
+        # before each state is due until a period after it; 0 sleeps in select until a datagram comes.
         if not (busy_poll_s >= 0.0 and math.isfinite(busy_poll_s)):
             raise ValueError(f"busy_poll_s must be finite and >= 0, got {busy_poll_s}")
         self.busy_poll_s = float(busy_poll_s)
@@ -66,27 +66,26 @@ class PymavlinkLink(LinkCore):
             return a.wait_fresh(mark, timeout_s)
         # Read the socket in this (the loop's) thread: see Transport.pump. Waking a process
         # that sleeps in select costs 50-150 µs on a VM (bench/loop_latency.py's
-        # vehicle_wake_us measures it on the other end), more than the rest of the step; so the
-        # wait sleeps until shortly before the next state is due (ArrivalClock) and polls from
-        # there: for WAKE_WINDOW_S around it by default, from busy_poll_s before it until a
-        # period after it when asked to (that share of a core).
+        # vehicle_wake_us measures it on the other end), more than the rest of the step; busy
+        # polling from busy_poll_s before the state is due (ArrivalClock) takes that off the
+        # path, for that share of a core. (A short window around each state by default was
+        # measured slower than sleeping, and dearer: bench.loop_latency, 2026-12-18.)
         # Each read takes every frame waiting, so the state used is the newest one there.
         arrivals = self.arrivals
         deadline = time.monotonic() + timeout_s
-        before = max(self.busy_poll_s, WAKE_WINDOW_S)
-        after = None if self.busy_poll_s else WAKE_WINDOW_S
+        spin = self.busy_poll_s
         while not a.is_fresh(mark):
             now = time.monotonic()
             left = deadline - now
             if left <= 0:
                 return None
-            if arrivals.polling(now, before, after):
+            if spin and arrivals.polling(now, spin):
                 if not tr.poll():
                     spin_yield()
                 continue
-            alarm = arrivals.alarm_s(before)
+            alarm = arrivals.alarm_s(spin) if spin else -math.inf
             if alarm <= now or alarm - now >= left:
-                tr.pump(left)           # late or lost, or not streaming yet: sleep until one comes
+                tr.pump(left)           # not polling: sleep until a datagram comes
             elif not tr.pump(alarm - now):
                 arrivals.woke(alarm, time.monotonic())
         s = a.latest()
