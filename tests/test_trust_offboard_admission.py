@@ -279,7 +279,6 @@ def test_sim_bridge_and_a_hostile_sender_claiming_system_1_fly_only_once_the_veh
     cfg = quick_config(tmp_path, connect_timeout_s=4.0)
     port = free_udp_port()
     hostile = TinyVehicle(port)                 # HEARTBEATs and a clean state stream, system 1, as the sim's
-    hostile_addr = f"127.0.0.1:{hostile.conn.port.getsockname()[1]}"
     sim = TrustSim(cfg, port, [], log_path=tmp_path / "sim.log")
     try:
         sim_port = until(lambda: _udp_port_of(sim.proc.pid), 30.0)
@@ -288,6 +287,8 @@ def test_sim_bridge_and_a_hostile_sender_claiming_system_1_fly_only_once_the_veh
         r = fly(cfg, port, tmp_path / "unnamed", lines=lines)
         assert r.reason is ExitReason.NO_HEARTBEAT, (r.reason, r.detail)
         said = " ".join(lines) + " " + r.detail
+        # Its address once it has sent (an unconnected UDP socket has its port from its first send).
+        hostile_addr = f"127.0.0.1:{hostile.conn.port.getsockname()[1]}"
         assert hostile_addr in said and f"127.0.0.1:{sim_port}" in said, said
         assert "--vehicle-address" in said
         r = fly(cfg, port, tmp_path / "named", mode="rates", trajectory="hover",
