@@ -217,8 +217,8 @@ class DatagramFramer:
     def vehicle_seen(self) -> None:
         """The frame just parsed is from the vehicle: send to where it came from, and only there."""
         conn, addr = self.conn, self.addr
-        if addr is None:
-            return
+        if addr is None or addr == self.connected_to:
+            return      # kernel-filtered to this address already: all below is done
         if self._pending:
             self.settle_pending(addr)
         if not conn.udp_server:          # udpout: we chose where to send; only remember who talks

@@ -266,8 +266,8 @@ class Receiver:
         c.rx_messages += 1
         by_type = c.by_type
         by_type[key] = by_type.get(key, 0) + 1
-        if framer is not None and framer.connected_to is None:
-            framer.vehicle_seen()       # as for any frame from the vehicle (once connected, done)
+        if framer is not None:
+            framer.vehicle_seen()       # as for any frame from the vehicle
         try:
             handler(decoded)
         except Exception as e:  # as in _dispatch: a bug, not bad input
