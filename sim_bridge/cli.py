@@ -88,6 +88,23 @@ def _sysid(s: str) -> int:
     return v
 
 
+def _instances(s: str) -> int:
+    try:
+        return int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {s!r}") from None
+
+
+def _port(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {s!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"must be in 0..65535, got {v}")
+    return v
+
+
 def _mavlink_url(text: str) -> str:
     """A connection string the endpoints can open (one line saying what is wrong if not)."""
     from offboard.connection import ConnectionStringError, parse_connection
@@ -131,6 +148,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print one JSON object per second (t_sim_s, mode, armed, position_ned_m, ...)")
     p.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="exit after S wall-clock seconds")
+    # Several vehicles, laid out like PX4 multi-instance SITL (sim_bridge/instances.py).
+    multi = p.add_argument_group("several vehicles (PX4 multi-instance layout, see sim_bridge/instances.py)")
+    multi.add_argument("--instances", type=_instances, default=None, metavar="N",
+                       help="N vehicles, one process each: vehicle i has sysid --sysid + i, sends to "
+                            "127.0.0.1:14540+i (like PX4, every instance above 9 to 14549) and 14550")
+    multi.add_argument("--spacing", type=float, default=2.0, metavar="M",
+                       help="with --instances: metres east between neighbouring vehicles at start (default 2)")
+    multi.add_argument("--base-port", type=_port, default=14540, metavar="PORT",
+                       help="with --instances: the offboard port of instance 0 (default 14540, PX4's)")
+    multi.add_argument("--gcs-port", type=_port, default=14550, metavar="PORT",
+                       help="with --instances: the ground-station port (default 14550; 0: none)")
     return p
 
 
@@ -166,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.step_ms is not None and not args.lockstep:
         print("sim-bridge: --step-ms needs --lockstep", file=sys.stderr)
         return 2
+    if args.instances is not None:
+        from .instances import run as run_instances
+        return run_instances(args)
     from offboard.config import ConfigError, load_config
 
     from .sim_config import parse_sim_table
