@@ -270,6 +270,8 @@ class Flight:
         self._track_sq_err_m2 = 0.0
         self._track_n = 0
         self._track_max_m = 0.0
+        self._last_tv = 0.0                       # vehicle s of the last state stepped
+        self._failsafe_thread: threading.Thread | None = None   # a stepped flight's failsafe (begin/step)
 
     @property
     def finished(self) -> bool:
@@ -314,13 +316,92 @@ class Flight:
             r.detail = (f"{e}: stopped commanding at once; the vehicle's offboard-loss failsafe takes over"
                         if self._phase is not None else "interrupted before the flight started")
         finally:
-            self._finished.set()
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            r.timing = self.stats.summary()
-            r.counters = self.link.counters.as_dict()
+            self._conclude()
+        return r
+
+    def _conclude(self) -> None:
+        """The end of a flight, however it ended: the worker stopped, the figures taken, said."""
+        r = self.result
+        if self._finished.is_set():
+            return
+        self._finished.set()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        if self._track_n:
+            r.track_rms_m = math.sqrt(self._track_sq_err_m2 / self._track_n)
+            r.track_max_m = self._track_max_m
+        r.timing = self.stats.summary()
+        r.counters = self.link.counters.as_dict()
         self._say("exit", f"{r.reason.name} (exit {r.exit_code}): {r.reason.text}"
                   + (f"; {r.detail}" if r.detail else ""))
-        return r
+
+    # --- stepped from outside: one thread steps many flights (offboard.swarm) -------------------
+    #
+    # begin() connects and plans (blocking: run it on a thread of its own), then step(s) takes
+    # each fresh state, check_stale() the time between them; a failsafe's commands run on a
+    # thread of their own (stepped_over() says when they are done), so one vehicle's failsafe
+    # never stalls the others' steps. end() concludes and returns the result.
+
+    def begin(self) -> StateSample | None:
+        """Connect, plan and enter the prestream; the first state, or None when the flight
+        already ended (no HEARTBEAT, refused before arming...; see :attr:`result`)."""
+        try:
+            first = self._connect()
+            self._plan(first)
+            self._start_loop(first)
+            return first
+        except _Stop as s:
+            self.result.reason, self.result.detail = s.reason, s.detail
+            return None
+
+    def step(self, s: StateSample) -> bool:
+        """One fresh state's step (see :meth:`_step`); True once the flight is over (landed and
+        disarmed, or its failsafe started)."""
+        if self._failsafe_thread is not None:
+            return True
+        try:
+            return self._step(s)
+        except (_Stop, Interrupt) as stop:
+            self._stop_stepping(stop)
+            return True
+
+    def check_stale(self) -> bool:
+        """Between states: the failsafe when the newest state is older than state_max_age_s;
+        True once the flight is over."""
+        if self._failsafe_thread is not None:
+            return True
+        s = self.link.latest()
+        if s is not None and s.state.age_s <= self.fc.state_max_age_s:
+            return False
+        try:
+            self._stale()
+        except _Stop as stop:
+            self._stop_stepping(stop)
+        return True
+
+    def _stop_stepping(self, stop: Exception) -> None:
+        if isinstance(stop, Interrupt):
+            stop = _Stop(ExitReason.INTERRUPTED, f"{stop}: stopped commanding at once; the vehicle's "
+                         "offboard-loss failsafe takes over")
+            work = None          # a second stop request: nothing more is commanded
+        else:
+            work = stop
+        self.result.reason, self.result.detail = stop.reason, stop.detail
+        self.link.stop_setpoints()
+        self._failsafe_thread = threading.Thread(target=self._failsafe if work else None, args=(work,) if work else (),
+                                                 daemon=True, name="failsafe")
+        self._failsafe_thread.start()
+
+    def stepped_over(self) -> bool:
+        """The stepped flight reached DONE, or its failsafe's commands are done."""
+        t = self._failsafe_thread
+        return self._phase is Phase.DONE or (t is not None and not t.is_alive())
+
+    def end(self) -> FlightResult:
+        """Conclude a stepped flight (waiting for its failsafe's commands); its result."""
+        if self._failsafe_thread is not None:
+            self._failsafe_thread.join()
+        self._conclude()
+        return self.result
 
     def _connect(self) -> StateSample:
         """The vehicle's HEARTBEAT (connect, or still fresh after a reconnect), its streams asked
@@ -404,72 +485,75 @@ class Flight:
 
     # --- the loop ----------------------------------------------------------------------------------
 
-    def _loop(self, first: StateSample) -> None:
-        """From ``first`` to DONE, or a failsafe (_Stop, after :meth:`_failsafe`)."""
+    def _start_loop(self, first: StateSample) -> None:
+        """The pacers, the state-rate probe and the prestream, from ``first``."""
         self._pacer = None if self.sync_state else Pacer(self.rate_hz, spin_s=self.fc.busy_poll_us * 1e-6)
         self._ground_pacer = Pacer(self.rate_hz)
         self._rate_probe = [first.mark[1], first.mark[1], first.vehicle_time_s, first.vehicle_time_s]
+        self._last_tv = first.vehicle_time_s
         self._enter(Phase.PRESTREAM, first.vehicle_time_s)
+
+    def _loop(self, first: StateSample) -> None:
+        """From ``first`` to DONE, or a failsafe (_Stop, after :meth:`_failsafe`): every fresh
+        state, one :meth:`_step`."""
+        self._start_loop(first)
         try:
             with GarbageOffPath() as garbage:
-                self._steps_until_done(first.vehicle_time_s, garbage)
+                mark = None
+                while True:
+                    garbage.collect()
+                    s = self._next_state(self._pacer, mark)
+                    if s is None:
+                        continue
+                    mark = s.mark
+                    if self._step(s):
+                        return
         except _Stop as stop:
             self._failsafe(stop)
             raise
-        finally:
-            if self._track_n:
-                self.result.track_rms_m = math.sqrt(self._track_sq_err_m2 / self._track_n)
-                self.result.track_max_m = self._track_max_m
 
-    def _steps_until_done(self, last_tv: float, garbage: GarbageOffPath) -> None:
-        """Every fresh state: its setpoint computed and sent (nothing else between the state and
-        the wire), then the vehicle's HEARTBEAT, the envelope and the log, then the phase's step."""
+    def _step(self, s: StateSample) -> bool:
+        """One fresh state: its setpoint computed and sent (nothing else between the state and
+        the wire), then the vehicle's HEARTBEAT, the envelope and the log, then the phase's step.
+        True when the flight is DONE; _Stop on a failsafe."""
         ctl, link = self.controller, self.link
-        mark = None
-        while True:
-            garbage.collect()
-            s = self._next_state(self._pacer, mark)
-            if s is None:
-                continue
-            mark = s.mark
-            t0 = time.perf_counter()
-            t_v = s.vehicle_time_s
-            dt = min(max(t_v - last_tv, 0.0), 0.1)
-            last_tv = t_v
-            state = s.state
-            airborne = self._phase in AIRBORNE
-            if airborne:
-                ref = self._path.sample(t_v - self._phase_t0)
-                try:
-                    sp = ctl.command(state, ref, dt)
-                except ControllerError as e:
-                    raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
-            elif self._phase in (Phase.TOUCHDOWN, Phase.DISARM) and self.mode == "attitude":
-                # On the ground: zero thrust and the attitude it has, so nothing is corrected
-                # against the ground (a level command on a slope tips it).
-                ref = None
-                sp = AttitudeSetpoint(thrust=0.0, attitude_quat=np.array(state.attitude_quat, dtype=float))
-            else:
-                ref = None
-                sp = idle_setpoint(self.mode, state.euler_rad[2])
-            t1 = time.perf_counter()
+        t0 = time.perf_counter()
+        t_v = s.vehicle_time_s
+        dt = min(max(t_v - self._last_tv, 0.0), 0.1)
+        self._last_tv = t_v
+        state = s.state
+        airborne = self._phase in AIRBORNE
+        if airborne:
+            ref = self._path.sample(t_v - self._phase_t0)
             try:
-                link.send_setpoint(sp, int(round(t_v * 1000)))
-            except NotFiniteSetpoint as e:
+                sp = ctl.command(state, ref, dt)
+            except ControllerError as e:
                 raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
-            except (LinkError, OSError) as e:
-                raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
-            t2 = time.perf_counter()
-            # From here on the step is off the state->setpoint path. A failsafe found here
-            # stops commanding before the next state is read, one setpoint later than a
-            # test before the send would have.
-            st = self._vehicle_status()
-            self._check_and_log(s, ref, sp, airborne, t1 - t0, t2 - t1)
-            if self._stop_requests and not self._interrupted:
-                self._on_interrupt(s)
-            self._advance(s, st)
-            if self._phase is Phase.DONE:
-                return
+        elif self._phase in (Phase.TOUCHDOWN, Phase.DISARM) and self.mode == "attitude":
+            # On the ground: zero thrust and the attitude it has, so nothing is corrected
+            # against the ground (a level command on a slope tips it).
+            ref = None
+            sp = AttitudeSetpoint(thrust=0.0, attitude_quat=np.array(state.attitude_quat, dtype=float))
+        else:
+            ref = None
+            sp = idle_setpoint(self.mode, state.euler_rad[2])
+        t1 = time.perf_counter()
+        try:
+            link.send_setpoint(sp, int(round(t_v * 1000)))
+        except NotFiniteSetpoint as e:
+            raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+        except (LinkError, OSError) as e:
+            raise _Stop(ExitReason.VEHICLE_LOST, f"cannot send setpoints: {e}") from None
+        t2 = time.perf_counter()
+        # From here on the step is off the state->setpoint path. A failsafe found here
+        # stops commanding before the next state is read, one setpoint later than a
+        # test before the send would have.
+        st = self._vehicle_status()
+        self._check_and_log(s, ref, sp, airborne, t1 - t0, t2 - t1)
+        if self._stop_requests and not self._interrupted:
+            self._on_interrupt(s)
+        self._advance(s, st)
+        return self._phase is Phase.DONE
 
     def _next_state(self, pacer: Pacer | None, mark) -> StateSample | None:
         """A state fresher than ``mark``; None when there is none yet but the last is not stale.
