@@ -160,3 +160,33 @@ def trajectory_outside(fc: FlightConfig, home: Home, trajectory) -> str | None:
         if why:
             return f"the trajectory at t = {t:.2f} s: {'reference ' if why.startswith('speed') else ''}{why}"
     return None
+
+
+# Between the vehicles of a swarm (offboard swarm --min-separation-m): the least distance (m)
+# two vehicles may come to, in the formation's frame.
+MIN_SEPARATION_M = 1.0
+
+
+def closest_pair(positions_ned_m: Mapping[int, tuple[float, float, float]]) -> tuple[int, int, float] | None:
+    """The two vehicles closest to each other, as (i, j, distance m) with i < j, or None for
+    fewer than two. ``positions_ned_m``: vehicle number -> position (NED m) in one shared frame."""
+    items = sorted(positions_ned_m.items())
+    best = None
+    for a in range(len(items)):
+        i, (n1, e1, d1) = items[a]
+        for b in range(a + 1, len(items)):
+            j, (n2, e2, d2) = items[b]
+            dn, de, dd = n1 - n2, e1 - e2, d1 - d2
+            dist2 = dn * dn + de * de + dd * dd
+            if best is None or dist2 < best[2]:
+                best = (i, j, dist2)
+    return None if best is None else (best[0], best[1], math.sqrt(best[2]))
+
+
+def separation_breach(closest: tuple[int, int, float] | None, min_separation_m: float) -> str | None:
+    """Why the closest pair (:func:`closest_pair`) breaks the separation rule between vehicles
+    (offboard.swarm), or None."""
+    if closest is None or closest[2] >= min_separation_m:
+        return None
+    i, j, dist = closest
+    return f"vehicles {i} and {j} are {dist:.2f} m apart, closer than the minimum separation {min_separation_m:g} m"

@@ -378,6 +378,19 @@ class Flight:
             self._stop_stepping(stop)
         return True
 
+    def fail_safe(self, reason: ExitReason, detail: str) -> None:
+        """A failsafe decided outside this stepped flight (offboard.swarm's separation rule
+        between vehicles), acted on as the flight's own would be."""
+        if self._failsafe_thread is None and self._phase is not Phase.DONE:
+            if reason is ExitReason.ENVELOPE:
+                self.result.in_envelope = False
+            self._stop_stepping(_Stop(reason, detail))
+
+    def stop_now(self) -> None:
+        """A stepped flight's second stop request: stop commanding at once."""
+        if self._failsafe_thread is None:
+            self._stop_stepping(Interrupt("second interrupt"))
+
     def _stop_stepping(self, stop: Exception) -> None:
         if isinstance(stop, Interrupt):
             stop = _Stop(ExitReason.INTERRUPTED, f"{stop}: stopped commanding at once; the vehicle's "

@@ -278,3 +278,48 @@ def _equal_3d(ax, x, y, z) -> None:
     ax.set_xlim(mid[0] - half, mid[0] + half)
     ax.set_ylim(mid[1] - half, mid[1] + half)
     ax.set_zlim(max(mid[2] - half, min(0.0, z.min())), mid[2] + half)
+
+
+def plot_swarm(flights: Sequence[tuple[str, str | Path, tuple[float, float, float]]], out_png: str | Path,
+               title: str = "") -> Path:
+    """One picture of several vehicles' flights (``offboard swarm``): each ``(label, log_dir,
+    slot_ned_m)`` drawn in the formation's frame (its local positions moved to its slot, m):
+    the paths from above against their references, and altitude against time. Vehicles whose log
+    has no row are left out. Returns ``out_png``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_png = Path(out_png)
+    fig, (top, alt) = plt.subplots(1, 2, figsize=(15, 6.5), dpi=100, gridspec_kw={"width_ratios": [1.1, 1]})
+    fig.suptitle(title, fontsize=11)
+    for k, (label, log_dir, slot) in enumerate(flights):
+        data = read_log(log_dir)
+        if len(data) == 0:
+            continue
+        c, color = data.columns, f"C{k % 10}"
+        sn, se, sd = slot
+        top.plot(c["ref_y_m"] + se, c["ref_x_m"] + sn, color=color, ls="--", lw=0.9, alpha=0.7)
+        top.plot(c["y_m"] + se, c["x_m"] + sn, color=color, lw=1.4, label=label)
+        top.plot(c["y_m"][-1] + se, c["x_m"][-1] + sn, "o", color=color, ms=6)
+        t = c["t_s"] - c["t_s"][0]
+        alt.plot(t, -(c["ref_z_m"] + sd), color=color, ls="--", lw=0.9, alpha=0.7)
+        alt.plot(t, -(c["z_m"] + sd), color=color, lw=1.3, label=label)
+    top.set_xlabel("east (m)")
+    top.set_ylabel("north (m)")
+    top.set_title("paths from above (dashed: references; dot: where each log ends)", fontsize=10)
+    top.set_aspect("equal", adjustable="datalim")
+    top.grid(True, alpha=0.3)
+    top.legend(loc="best", fontsize=8)
+    alt.set_xlabel("t since the vehicle's first step (s)")
+    alt.set_ylabel("altitude (m)")
+    alt.set_title("altitude (dashed: references)", fontsize=10)
+    alt.grid(True, alpha=0.3)
+    alt.legend(loc="best", fontsize=8)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_png.with_name(f".{out_png.stem}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(out_png)
+    return out_png

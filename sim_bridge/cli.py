@@ -155,9 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "127.0.0.1:14540+i (like PX4, every instance above 9 to 14549) and 14550")
     multi.add_argument("--spacing", type=float, default=2.0, metavar="M",
                        help="with --instances: metres east between neighbouring vehicles at start (default 2)")
-    multi.add_argument("--base-port", type=_port, default=14540, metavar="PORT",
+    multi.add_argument("--base-port", type=_port, default=None, metavar="PORT",
                        help="with --instances: the offboard port of instance 0 (default 14540, PX4's)")
-    multi.add_argument("--gcs-port", type=_port, default=14550, metavar="PORT",
+    multi.add_argument("--gcs-port", type=_port, default=None, metavar="PORT",
                        help="with --instances: the ground-station port (default 14550; 0: none)")
     return p
 

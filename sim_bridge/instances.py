@@ -33,19 +33,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-# PX4's px4-rc.mavlink: offboard/API link 14540 + i, all instances above 9 on 14549; GCS 14550.
-OFFBOARD_BASE_PORT = 14540
-GCS_PORT = 14550
-PX4_SHARED_ABOVE = 9            # instances above this share port base + 9
+from offboard.link.px4 import GCS_PORT, OFFBOARD_PORT_BASE, instance_offboard_port as offboard_port  # PX4's layout
+
 DEFAULT_SPACING_M = 2.0         # east between neighbouring vehicles at start (m)
 EARTH_RADIUS_M = 6_378_137.0    # WGS-84 equatorial radius, for the home offsets
 MAX_INSTANCES = 254             # system ids 1..255, one per vehicle
 STOP_TIMEOUT_S = 5.0
-
-
-def offboard_port(instance: int, base_port: int = OFFBOARD_BASE_PORT) -> int:
-    """Where instance ``instance`` sends its offboard/API link (PX4's layout, see module doc)."""
-    return base_port + min(instance, PX4_SHARED_ABOVE)
 
 
 def home_east_of(home: tuple[float, float, float], east_m: float) -> tuple[float, float, float]:
@@ -181,6 +174,8 @@ def run(args) -> int:
     except (OSError, ValueError) as e:
         print(f"sim-bridge: {args.config}: {e}", file=sys.stderr)
         return 2
+    base_port = OFFBOARD_PORT_BASE if args.base_port is None else args.base_port
+    gcs_port = GCS_PORT if args.gcs_port is None else args.gcs_port
     stop = threading.Event()
 
     def on_signal(signum, frame):
@@ -188,18 +183,18 @@ def run(args) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    insts = [Instance(i, args.sysid + i, offboard_port(i, args.base_port), f) for i, f in enumerate(files)]
+    insts = [Instance(i, args.sysid + i, offboard_port(i, base_port), f) for i, f in enumerate(files)]
     lock = threading.Lock()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     for inst in insts:
         # Own session each: a Ctrl-C at the terminal reaches only us, and we stop them in order.
-        inst.proc = subprocess.Popen(child_argv(args, inst, args.gcs_port), stdout=subprocess.PIPE, text=True,
+        inst.proc = subprocess.Popen(child_argv(args, inst, gcs_port), stdout=subprocess.PIPE, text=True,
                                      env=env, start_new_session=True)
         threading.Thread(target=_relay, args=(inst, args.json_status, lock), daemon=True).start()
         with lock:
             print(f"sim-bridge: instance {inst.index} sysid {inst.sysid} pid {inst.proc.pid}: offboard link "
                   f"udpout:127.0.0.1:{inst.offboard_port}"
-                  + (f", ground station udpout:127.0.0.1:{args.gcs_port}" if args.gcs_port else ""),
+                  + (f", ground station udpout:127.0.0.1:{gcs_port}" if gcs_port else ""),
                   file=sys.stderr, flush=True)
     t_end = time.monotonic() + args.duration if args.duration else math.inf
     try:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ..config import DESIGN_FOR_MODE, MAX_RATE_HZ, MIN_RATE_HZ, Config, ConfigError, load_config
 from ..envelope import FlightConfig
+from ..rig import RESULT_NAME  # noqa: F401  (where offboard run writes its result)
 from ..state import MODES
 from ..trajectory import TRAJECTORY_NAMES
 
@@ -66,7 +67,6 @@ stops MAVSDK's offboard stream when the state goes stale, so a stalled controlle
 hidden from the flight stack.
 """
 
-RESULT_NAME = "result.json"
 
 
 def add_flight_arguments(p: argparse.ArgumentParser) -> None:
@@ -261,49 +261,20 @@ def default_log_dir(root: str | Path = "logs") -> Path:
 def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_state: bool,
         link_kwargs: dict | None = None, echo=None, install_signals: bool = True,
         reconnect: int = 0, reconnect_wait_s: float = 60.0):
-    """Open the log and the link, fly (again after a broken link, up to ``reconnect`` times),
-    close both; returns the FlightResult. ``link_kwargs`` may hold ``signing_key`` (bytes) and
-    ``vehicle_address`` ((host, port))."""
-    from ..flight import ExitReason, Flight, Interrupt
-    from ..link import open_link
-    from ..logs import FlightLog, write_atomic
+    """Open the log and the link (:class:`offboard.rig.Rig`), fly (again after a broken link, up
+    to ``reconnect`` times), close both; returns the FlightResult. ``link_kwargs`` may hold
+    ``signing_key`` (bytes) and ``vehicle_address`` ((host, port))."""
+    from ..flight import ExitReason, Interrupt
     from ..reconnect import Session
-    from ..signing import key_fingerprint
+    from ..rig import Rig
 
     link_kwargs = dict(link_kwargs or {})
     check_connect(connect, link_kwargs.get("baud", 57600), link_kwargs.get("vehicle_address"))
-    key = link_kwargs.get("signing_key")
-    say_echo = echo or (lambda line: print(line, file=sys.stderr, flush=True))
-    say_echo(f"offboard: {setup.gains}")
-    log = FlightLog(log_dir, controller=setup.controller,
-                    meta={"config": str(setup.cfg.path), "connect": connect, "link": backend,
-                          "trajectory": setup.trajectory, "sync": "state" if sync_state else "timer",
-                          "busy_poll_us": setup.fc.busy_poll_us, "gains": setup.gains,
-                          "signing": key_fingerprint(key) if key else "off"})
-    del key
-    t_log0 = time.monotonic()
-
-    def say(kind: str, message: str) -> None:
-        say_echo(f"offboard: {message}")
-        log.record_event(time.monotonic() - t_log0, kind, message)
-
-    link = None
+    rig = Rig(setup, connect, backend, log_dir, sync_state, link_kwargs, echo=echo)
     result = None
     try:
-        if setup.fc.busy_poll_us:
-            link_kwargs["busy_poll_s"] = setup.fc.busy_poll_us * 1e-6
-        link = open_link(backend, connect, on_frame=log.record_mavlink,
-                         on_notice=lambda line: say("trust", line), **link_kwargs)
-        link_kwargs.pop("signing_key", None)
-
-        def make_flight(connected: bool) -> Flight:
-            return Flight(link, setup.controller, setup.fc, setup.trajectory, setup.rate_hz,
-                          sync_state=sync_state, log=log,
-                          trajectory_options=setup.fc.options_for(setup.trajectory), echo=echo,
-                          connected=connected, force_disarm=setup.force_disarm,
-                          t0_s=t_log0)     # one time base in events.csv across reconnects
-
-        session = Session(link, make_flight, reconnect, reconnect_wait_s, say)
+        link = rig.open()
+        session = Session(link, rig.make_flight, reconnect, reconnect_wait_s, rig.say)
         old = {}
         if install_signals:
             def on_signal(signum, frame):
@@ -321,16 +292,9 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
         finally:
             for sig, h in old.items():
                 signal.signal(sig, h)
-        link.transport.refusals.flush()
-        result.counters = link.counters.as_dict()
-        log.record_event(time.monotonic() - t_log0, "result", json.dumps(result.as_dict()))
         return result
     finally:
-        if link is not None:
-            link.close()
-        log.close()
-        if result is not None:
-            write_atomic(Path(log_dir) / RESULT_NAME, json.dumps(result.as_dict(), indent=2) + "\n")
+        rig.close(result)
 
 
 def signing_key_from_args(args) -> bytes | None:

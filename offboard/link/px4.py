@@ -32,6 +32,19 @@ FORCE_ARM_MAGIC = 21196
 # ms after its MAVLink receiver; on a loaded machine, tens of ms.
 SET_MODE_FINAL_ACK_S = 0.25
 
+# PX4 multi-instance SITL's ports (ROMFS init.d-posix/px4-rc.mavlink): instance i (system id
+# i + 1) sends its offboard/API link to 127.0.0.1:OFFBOARD_PORT_BASE + i, every instance above
+# SHARED_PORT_ABOVE to OFFBOARD_PORT_BASE + SHARED_PORT_ABOVE (14549), its GCS link to GCS_PORT.
+OFFBOARD_PORT_BASE = 14540
+SHARED_PORT_ABOVE = 9
+GCS_PORT = 14550
+
+
+def instance_offboard_port(instance: int, base_port: int = OFFBOARD_PORT_BASE) -> int:
+    """Where PX4 SITL instance ``instance`` sends its offboard/API link (see OFFBOARD_PORT_BASE)."""
+    return base_port + min(instance, SHARED_PORT_ABOVE)
+
+
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
 MAV_COMP_ID_ONBOARD_COMPUTER = 191

@@ -91,6 +91,11 @@ class Transport:
     def can_pump(self) -> bool:
         return self.receiver.can_pump
 
+    def fileno(self) -> int | None:
+        """The socket a caller that pumps (:attr:`can_pump`) may wait on with its others
+        (offboard.swarm selects over every vehicle's); None when it may not."""
+        return self._conn.port.fileno() if self._conn is not None and self.can_pump else None
+
     # --- lifecycle -------------------------------------------------------------------------
 
     def open(self) -> None:
