@@ -95,7 +95,7 @@ class SwarmVehicle:
         return f"vehicle {self.index} (system {self.system_id})"
 
     def as_dict(self) -> dict:
-        d = {"vehicle": self.index, "system_id": self.system_id, "connect": self.connect,
+        d = {"index": self.index, "system_id": self.system_id, "connect": self.connect,
              "slot_ned_m": list(self.slot_ned_m), "log_dir": str(self.rig.log_dir) if self.rig else None}
         if self.result is not None:
             d.update(self.result.as_dict())

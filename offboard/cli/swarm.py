@@ -53,6 +53,8 @@ def register(subparsers) -> None:
     p.add_argument("--vehicles", type=int, metavar="N", help="how many vehicles (default: one per --connect)")
     p.add_argument("--connect", action="append", metavar="URL",
                    help="vehicle I's connection string, repeatable, in order (default udpin:0.0.0.0:14540+I)")
+    p.add_argument("--system-id", type=int, action="append", metavar="ID",
+                   help="vehicle I's MAVLink system id, repeatable, in order (default I+1, PX4 SITL's)")
     p.add_argument("--formation", default="line:2.0", metavar="line:S | FILE",
                    help="the slots: line:S (S m east of each other; default line:2.0) or a slots file")
     p.add_argument("--min-separation-m", type=float, default=MIN_SEPARATION_M, metavar="M",
@@ -67,8 +69,8 @@ def register(subparsers) -> None:
     p.set_defaults(func=main)
 
 
-def plan(args) -> tuple[list[str], list[tuple[float, float, float]]]:
-    """The connections and slots (ConfigError, exit 2, on bad input)."""
+def plan(args) -> tuple[list[str], list[int], list[tuple[float, float, float]]]:
+    """The connections, system ids and slots (ConfigError, exit 2, on bad input)."""
     from ..swarm import default_connects, parse_formation
     from .run import check_connect
 
@@ -86,13 +88,16 @@ def plan(args) -> tuple[list[str], list[tuple[float, float, float]]]:
         check_connect(c)
     if len(set(connects)) != len(connects):
         raise ConfigError("--connect", "", "two vehicles on one connection: each vehicle needs its own")
+    sysids = list(args.system_id) if args.system_id else [i + 1 for i in range(n)]
+    if len(sysids) != n or not all(1 <= s <= 255 for s in sysids) or len(set(sysids)) != n:
+        raise ConfigError("--system-id", "", f"one distinct id in 1..255 per vehicle ({n}), got {sysids}")
     if not args.min_separation_m >= 0:
         raise ConfigError("--min-separation-m", "", f"must be >= 0 m, got {args.min_separation_m:g}")
     slots = parse_formation(args.formation, n)
     why = separation_breach(closest_pair(dict(enumerate(slots))), args.min_separation_m)
     if why:
         raise ConfigError("--formation", "", f"the slots themselves: {why}")
-    return connects, slots
+    return connects, sysids, slots
 
 
 def main(args) -> int:
@@ -101,7 +106,7 @@ def main(args) -> int:
     from ..swarm import Swarm, SwarmVehicle
     from .run import default_log_dir, setup_flight
 
-    connects, slots = plan(args)
+    connects, sysids, slots = plan(args)
     setup = setup_flight(argparse.Namespace(config=args.config, mode=args.mode, trajectory=args.trajectory,
                                             rate_hz=args.rate_hz, busy_poll_us=None, link="pymavlink"))
     log_root = Path(args.log_dir) if args.log_dir else default_log_dir("logs").with_name(
@@ -115,7 +120,7 @@ def main(args) -> int:
 
         # Each vehicle its own controller (its integrator, its last step): a copy of the one designed.
         own = dataclasses.replace(setup, controller=copy.deepcopy(setup.controller))
-        v = SwarmVehicle(i, i + 1, connect, slot)
+        v = SwarmVehicle(i, sysids[i], connect, slot)
         v.rig = Rig(own, connect, "pymavlink", log_root / f"vehicle-{i}", sync_state=True,
                     link_kwargs={"target_system": v.system_id}, echo=echo,
                     meta={"swarm_vehicle": i, "slot_ned_m": list(slot)})
