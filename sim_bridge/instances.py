@@ -9,10 +9,12 @@ port (base + 9), told apart by their system ids.
 
 One process per vehicle, this one supervising them: each vehicle is a whole ``sim-bridge`` (its
 own plant, estimate, flight stack, parameters, noise seed, log), as each PX4 instance is its own
-process. Measured (2-core VM, x500, 250 Hz streams, README "Several vehicles"): one vehicle takes
-about 7 % of a core and 75 MB; the bridge's loop is one thread that sleeps in ``select`` until its
-next physics step, so N of them in one interpreter would share one GIL and one core, while N
-processes spread over the cores, and a vehicle that dies (killed, crashed) takes no other with it.
+process. Why: the bridge's loop is one thread that sleeps in ``select`` until its next physics
+step; N of them in one interpreter would share one GIL, hence one core, and wake each other's
+steps late, while N processes spread over the cores, and a vehicle that dies (killed, crashed)
+takes no other with it (the tests kill one mid-flight). What it costs, measured on this 2-core VM
+(x500, default streams, no controller; 2026-12-18): 0.07-0.09 of a core and 140 MB resident per
+vehicle, 33 MB for this supervisor; a one-process form was not built to compare.
 
 Vehicle i stands ``spacing`` metres east of vehicle 0 (its ``[sim] home`` moved so; its local
 NED frame starts where it stands, as a PX4 instance's does), seed ``--seed + i``; the vehicle

@@ -120,3 +120,19 @@ def test_batch_sim_smoke(tmp_path):
     assert [s["workers"] for s in doc["sweeps"]] == [1, 2]
     assert {b["backend"] for b in doc["batch"]} == {"numba", "numpy"}
     assert all(b["vehicle_steps"] > 0 for b in doc["batch"])
+
+
+@pytest.mark.timeout(HANG_GUARD_S)
+def test_swarm_scale_smoke(tmp_path):
+    doc = smoke("swarm_scale", tmp_path)
+    assert doc["smoke"] is True
+    assert {r["contender"] for r in doc["rows"]} == {"swarm", "run-per-drone", "mavsdk-per-drone"}
+    for r in doc["rows"]:
+        assert r["vehicles"] == len(r["per_vehicle"]) == 2
+        lat = r["latency_us"]
+        assert lat["n"] > 0, r
+        assert 0 < lat["min"] <= lat["p50"] <= lat["p99"] <= lat["max"]
+        assert r["cpu_cores"] is None or 0.0 <= r["cpu_cores"] <= doc["machine"]["cores"] + 0.1
+        for v in r["per_vehicle"]:
+            assert v["answered"] > 0 and 0 <= v["deadline_misses"] <= v["states"]
+    assert 0 <= doc["swarm_most_vehicles_without_misses"] <= 2
