@@ -102,6 +102,17 @@ def instance_files(config: str, n: int, spacing_m: float, outdir: Path) -> list[
     return out
 
 
+def _die_with_parent() -> None:
+    """In the child before exec (Linux): SIGTERM when this supervisor dies, even by SIGKILL, so no
+    vehicle outlives it (elsewhere the supervisor's own stop is all there is)."""
+    try:
+        import ctypes
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
 def child_argv(args, inst: Instance, gcs_port: int) -> list[str]:
     """The ``sim-bridge`` command line of one instance: the flags given, its own ports, system
     id, seed and log folder."""
@@ -191,7 +202,8 @@ def run(args) -> int:
     for inst in insts:
         # Own session each: a Ctrl-C at the terminal reaches only us, and we stop them in order.
         inst.proc = subprocess.Popen(child_argv(args, inst, gcs_port), stdout=subprocess.PIPE, text=True,
-                                     env=env, start_new_session=True)
+                                     env=env, start_new_session=True,
+                                     preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
         threading.Thread(target=_relay, args=(inst, args.json_status, lock), daemon=True).start()
         with lock:
             print(f"sim-bridge: instance {inst.index} sysid {inst.sysid} pid {inst.proc.pid}: offboard link "
