@@ -209,9 +209,9 @@ class Swarm:
                     self._apply_stops(stepping)
                     if sel.get_map():
                         events = sel.select(SELECT_TIMEOUT_S)
-                    else:
+                    else:           # no socket to wait on yet (all still connecting) or none at all
                         events = []
-                        time.sleep(SELECT_TIMEOUT_S) if stepping or ending else None
+                        time.sleep(SELECT_TIMEOUT_S)
                     r.rounds += 1
                     for key, _ in events:
                         self._step(key.data)
