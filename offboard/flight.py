@@ -317,10 +317,11 @@ class Flight:
                         if self._phase is not None else "interrupted before the flight started")
         finally:
             self._conclude()
+        self._say_exit()
         return r
 
     def _conclude(self) -> None:
-        """The end of a flight, however it ended: the worker stopped, the figures taken, said."""
+        """The end of a flight, however it ended: the worker stopped, the figures taken."""
         r = self.result
         if self._finished.is_set():
             return
@@ -331,6 +332,9 @@ class Flight:
             r.track_max_m = self._track_max_m
         r.timing = self.stats.summary()
         r.counters = self.link.counters.as_dict()
+
+    def _say_exit(self) -> None:
+        r = self.result
         self._say("exit", f"{r.reason.name} (exit {r.exit_code}): {r.reason.text}"
                   + (f"; {r.detail}" if r.detail else ""))
 
@@ -413,7 +417,9 @@ class Flight:
         """Conclude a stepped flight (waiting for its failsafe's commands); its result."""
         if self._failsafe_thread is not None:
             self._failsafe_thread.join()
-        self._conclude()
+        if not self._finished.is_set():
+            self._conclude()
+            self._say_exit()
         return self.result
 
     def _connect(self) -> StateSample:

@@ -31,7 +31,8 @@ from typing import Callable, Sequence
 
 from .config import ConfigError
 from .envelope import closest_pair, separation_breach
-from .flight import ExitReason, Interrupt
+from .flight import ExitReason, FlightResult, Interrupt
+from .link import LinkError
 from .loop import GarbageOffPath
 
 CHECK_EVERY_S = 0.01          # stale states and separation, between the steps (s)
@@ -173,11 +174,17 @@ class Swarm:
         r = self.result
         t0, c0 = time.monotonic(), time.process_time()
         ready: queue.Queue = queue.Queue()
+        waiting = 0
         for v in self.vehicles:
-            v.rig.open()
+            try:
+                v.rig.open()
+            except LinkError as e:          # its port taken, say: that vehicle never connects
+                v.result = FlightResult(ExitReason.NO_HEARTBEAT, str(e))
+                v.rig.close(v.result)
+                continue
             v.flight = v.rig.make_flight()
             threading.Thread(target=_begin, args=(v, ready), daemon=True, name=f"begin-{v.index}").start()
-        waiting = len(self.vehicles)
+            waiting += 1
         stepping: list[SwarmVehicle] = []
         ending: list[SwarmVehicle] = []
         sel = selectors.DefaultSelector()
@@ -240,7 +247,7 @@ class Swarm:
         finally:
             sel.close()
             for v in self.vehicles:
-                if v.result is None:          # an error of ours mid-flight: each rig still closes
+                if v.result is None and v.flight is not None:   # an error of ours mid-flight: each rig still closes
                     v.flight.stop_now()
                     self._conclude(v)
             r.wall_s = time.monotonic() - t0
