@@ -408,6 +408,13 @@ class Flight:
                                                  daemon=True, name="failsafe")
         self._failsafe_thread.start()
 
+    @property
+    def waiting_on_ground(self) -> bool:
+        """In a phase that waits on wall-clock things (ACKs, HEARTBEATs): a stepped flight is
+        stepped at most at the loop rate there, so a lockstep vehicle's clock does not race
+        ahead while they come (what the ground pacer of :meth:`_next_state` does for :meth:`run`)."""
+        return self._phase in GROUND_PHASES
+
     def stepped_over(self) -> bool:
         """The stepped flight reached DONE, or its failsafe's commands are done."""
         t = self._failsafe_thread

@@ -8,7 +8,9 @@ each socket that has data, reads it in this thread, and steps that vehicle's fli
 state at once (the state -> setpoint path of ``offboard run``, vehicle by vehicle). Every
 CHECK_EVERY_S it also looks for stale states and checks the separation between vehicles. One
 vehicle's failsafe (its own commands on a thread of its own) lands or holds that vehicle only;
-the others fly on. Measured against a thread per vehicle: bench/swarm_scale.py.
+the others fly on. On the ground (waiting for ACKs and HEARTBEATs) a vehicle is stepped at most at
+the loop rate, so a lockstep simulator's clock does not race ahead meanwhile. Measured against a
+process per vehicle (``offboard run``, a MAVSDK server each): bench/swarm_scale.py.
 
 Formation: vehicle i stands at its slot (``line:S``: S metres east of its neighbour, as
 ``sim-bridge --instances N --spacing S`` and PX4 multi-vehicle SITL spawn them), its local NED
@@ -89,6 +91,8 @@ class SwarmVehicle:
     first: object = None          # its first state (None: the flight ended before it began)
     mark: object = None
     over: bool = False            # stepping done (DONE, or its failsafe started)
+    ground_due_s: float = 0.0     # monotonic s before which a ground step waits (the loop rate)
+    deferred: bool = False        # a ground step waits for ground_due_s
     result: object = None         # offboard.flight.FlightResult once concluded
 
     @property
@@ -214,8 +218,12 @@ class Swarm:
                             except Interrupt:
                                 v.flight.stop_now()
                     self._apply_stops(stepping)
+                    timeout = SELECT_TIMEOUT_S
+                    due = [v.ground_due_s for v in stepping if v.deferred]
+                    if due:
+                        timeout = min(timeout, max(0.0, min(due) - time.monotonic()))
                     if sel.get_map():
-                        events = sel.select(SELECT_TIMEOUT_S)
+                        events = sel.select(timeout)
                     else:           # no socket to wait on yet (all still connecting) or none at all
                         events = []
                         time.sleep(SELECT_TIMEOUT_S)
@@ -223,6 +231,9 @@ class Swarm:
                     for key, _ in events:
                         self._step(key.data)
                     now = time.monotonic()
+                    for v in stepping:
+                        if v.deferred and now >= v.ground_due_s and not v.over:
+                            self._step(v)
                     if now >= next_check:
                         next_check = now + CHECK_EVERY_S
                         for v in unpumped:
@@ -256,13 +267,23 @@ class Swarm:
 
     def _step(self, v: SwarmVehicle) -> None:
         """Read what the vehicle's socket holds (in this thread) and step its flight on a fresh state."""
-        link = v.flight.link
+        flight = v.flight
+        link = flight.link
         tr = link.transport
         if tr.can_pump:
             tr.poll()
+        ground = flight.waiting_on_ground
+        if ground:
+            now = time.monotonic()
+            if now < v.ground_due_s:
+                v.deferred = True
+                return
+        v.deferred = False
         s = link.wait_fresh(v.mark, 0.0)
         if s is None:
             return
+        if ground:
+            v.ground_due_s = now + 1.0 / flight.rate_hz
         v.mark = s.mark
         self.result.steps += 1
         if v.flight.step(s):

@@ -1,12 +1,14 @@
 """Several vehicles: `sim-bridge --instances N` (PX4's multi-instance layout) flown by one
 `offboard swarm` process, each vehicle failing safe on its own; two PX4 SITL instances together.
 
-The simulated flights run in real time (the swarm steps each vehicle on its own states), on the
-quick configuration of test_flight_sim (1 m take-off, an 8 s figure-8 at 100 Hz): about 20 s each.
+The simulated flights run in lockstep (the swarm steps each vehicle on its own states, and at most
+at the loop rate on the ground), on the quick configuration of test_flight_sim (1 m take-off, an
+8 s figure-8 at 100 Hz): 10-30 s each, longer on a loaded machine.
 """
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import re
@@ -22,11 +24,14 @@ from offboard.cli.demo import SimProcess
 from offboard.config import ConfigError
 from offboard.envelope import closest_pair, separation_breach
 from offboard.swarm import default_connects, parse_formation
-from test_flight_sim import quick_config
+from test_flight_sim import RATE_HZ, quick_config
 from waiting import until
 
 REPO = Path(__file__).resolve().parents[1]
 SWARM_TIMEOUT_S = 150.0
+# Slots 4 m apart: in lockstep each vehicle's clock runs at its own pace, so the three are not in
+# step along the figure-8 (1 m either side east), and never closer than 2 m.
+SPACING_M = 4.0
 
 
 def free_port_block(n: int) -> int:
@@ -49,10 +54,12 @@ def free_port_block(n: int) -> int:
     raise RuntimeError(f"no block of {n} free UDP ports")
 
 
-def start_instances(cfg: Path, n: int, base: int, tmp_path: Path, spacing_m: float = 2.0) -> SimProcess:
+def start_instances(cfg: Path, n: int, base: int, tmp_path: Path, spacing_m: float = SPACING_M) -> SimProcess:
+    """``sim-bridge --instances n`` in lockstep (one step per setpoint: a busy machine slows the
+    flights down but never starves a vehicle into a tilt), sending to base + i."""
     argv = [sys.executable, "-m", "sim_bridge", "--config", str(cfg), "--instances", str(n), "--spacing",
             f"{spacing_m:g}", "--base-port", str(base), "--gcs-port", "0", "--json-status",
-            "--log", str(tmp_path / "sim-log")]
+            "--log", str(tmp_path / "sim-log"), "--lockstep", "--step-ms", f"{1000.0 / RATE_HZ:g}"]
     sim = SimProcess(argv, tmp_path / "sim-bridge.log")
     sim.wait_running(60.0)
     return sim
@@ -118,7 +125,7 @@ def test_three_vehicles_fly_a_formation_figure8_and_land(tmp_path):
     base = free_port_block(3)
     sim = start_instances(cfg, 3, base, tmp_path)
     try:
-        r = subprocess.run(swarm_argv(cfg, base, 3, tmp_path / "swarm", "--formation", "line:2.0"),
+        r = subprocess.run(swarm_argv(cfg, base, 3, tmp_path / "swarm", "--formation", f"line:{SPACING_M:g}"),
                            capture_output=True, text=True, timeout=SWARM_TIMEOUT_S)
     finally:
         sim.stop()
@@ -131,9 +138,8 @@ def test_three_vehicles_fly_a_formation_figure8_and_land(tmp_path):
         assert v["track_rms_position_error_m"] < 0.1
         assert [p["phase"] for p in v["phases"]][-1] == "done"
         assert (Path(v["log_dir"]) / "controller.csv").is_file()
-    # The same path from slots 2 m apart (each started when it was ready, so not quite in step):
-    # never closer than the minimum separation, never far apart.
-    assert 1.0 <= out["separation"]["closest_m"] < 2.5
+    # The same path from slots 4 m apart, not in step: never closer than 2 m, never far apart.
+    assert 2.0 <= out["separation"]["closest_m"] < SPACING_M + 0.5
     assert Path(out["report"]).is_file()
     # Each simulated vehicle flew and ended landed and disarmed, on its own.
     last = {}
@@ -147,7 +153,8 @@ def test_one_vehicle_killed_mid_flight_only_it_fails_safe(tmp_path):
     cfg = quick_config(tmp_path, trajectory="figure8")
     base = free_port_block(3)
     sim = start_instances(cfg, 3, base, tmp_path)
-    swarm = subprocess.Popen(swarm_argv(cfg, base, 3, tmp_path / "swarm", "--no-report"),
+    swarm = subprocess.Popen(swarm_argv(cfg, base, 3, tmp_path / "swarm", "--no-report", "--formation",
+                                        f"line:{SPACING_M:g}"),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         # Vehicle 2 airborne (0.6 m of its 1 m take-off): its simulator process dies.
@@ -193,3 +200,34 @@ def test_two_px4_sitl_instances_fly_together(px4_sitl_factory, tmp_path):
         assert v["reason"] == "COMPLETE", v
         assert v["vehicle"]["flight_sw_version"]          # PX4 said what it is (AUTOPILOT_VERSION)
         assert [p["phase"] for p in v["phases"]][-1] == "done"
+
+
+def test_instance_files_space_the_homes_and_take_each_instance_table(tmp_path):
+    import tomllib
+
+    from sim_bridge.instances import instance_files
+    from sim_bridge.sim_config import parse_sim_table
+
+    import tomlkit
+
+    doc = tomlkit.parse((REPO / "configs" / "x500.toml").read_text(encoding="utf-8"))
+    doc["sim"] = {"mass_scale": 1.05}
+    doc["sim"]["instance"] = tomlkit.aot()
+    doc["sim"]["instance"].append(tomlkit.table())
+    doc["sim"]["instance"].append({"mass_scale": 1.2, "params": {"COM_OF_LOSS_T": 0.5}})
+    src = tmp_path / "v.toml"
+    src.write_text(tomlkit.dumps(doc), encoding="utf-8")
+    out = tmp_path / "out"
+    out.mkdir()
+    files = instance_files(str(src), 3, 4.0, out)
+    sims = [parse_sim_table(f, tomllib.loads(f.read_text())["sim"]) for f in files]
+    assert [s.mass_scale for s in sims] == [1.05, 1.2, 1.05]
+    assert sims[1].params == {"COM_OF_LOSS_T": 0.5} and sims[0].params == {}
+    lat0, lon0, _ = sims[0].home
+    for i, s in enumerate(sims):
+        # i x 4 m east: the same latitude, the longitude moved by 4 m / (R cos lat) each.
+        assert s.home[0] == lat0
+        east_m = math.radians(s.home[1] - lon0) * 6_378_137.0 * math.cos(math.radians(lat0))
+        assert east_m == pytest.approx(4.0 * i, abs=1e-6)
+    with pytest.raises(ConfigError, match="2 tables for 1 instances"):
+        instance_files(str(src), 1, 4.0, out)
