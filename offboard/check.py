@@ -2,36 +2,28 @@
 
 :func:`inspect_vehicle` listens to a vehicle over MAVLink and asks it three things, commanding
 nothing: AUTOPILOT_VERSION (MAV_CMD_REQUEST_MESSAGE: autopilot, version, capabilities, hence
-which output modes it takes, see :func:`offboard.link.px4.output_modes_taken`), the parameters
+which output modes it takes, by its flight stack's rules: offboard.link.stack), the parameters
 that decide what an offboard flight may do (PARAM_REQUEST_READ), and nothing else: the streams
 are measured as they arrive, at the rates the vehicle sends them by itself. :func:`readiness`
 turns what was seen into the problems that would stop an offboard flight (pure, tested alone).
 """
 from __future__ import annotations
 
-import struct
 import threading
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from .link.px4 import (MODE_FLAG_SAFETY_ARMED, Px4Mode, autopilot_name, capability_names,
-                       output_modes_taken, version_string)
+from .link.px4 import MODE_FLAG_SAFETY_ARMED, PX4_STACK, autopilot_name, capability_names, version_string
+from .link.stacks import stack_named
+from .link.vehicle_params import decode_param_value, param_name
 
-# Parameters that matter to an offboard flight (PX4 names), and why.
-PARAMS = {
-    "COM_OF_LOSS_T": "s without setpoints before the offboard-loss failsafe",
-    "COM_OBL_RC_ACT": "what the offboard-loss failsafe does (PX4: 0 position, 1 altitude, 2 manual, "
-                      "3 return, 4 land, 5 hold)",
-    "COM_RCL_EXCEPT": "bit 2 (4): an RC loss in OFFBOARD is not a failsafe",
-    "COM_RC_IN_MODE": "RC input (4: none, the companion alone)",
-    "COM_DISARM_PRFLT": "s armed on the ground before it disarms by itself",
-}
+# Parameters that matter to an offboard flight, and why: the PX4 stack's names (its own list,
+# offboard.link.px4; an ArduCopter's come from offboard.link.ardupilot).
+PARAMS = PX4_STACK.params
 REQUEST_MESSAGE = 512
 MSG_ID_AUTOPILOT_VERSION = 148
-RCL_EXCEPT_OFFBOARD = 4
 MAV_SYS_STATUS_PREARM_CHECK = 0x10000000
-INT_PARAM_TYPES = frozenset({1, 2, 3, 4, 5, 6})      # MAV_PARAM_TYPE_(U)INT8/16/32: sent bytewise
 # The state streams an offboard flight reads, and the slowest rate worth flying on (Hz).
 ATTITUDE_STREAMS = ("ATTITUDE_QUATERNION", "ATTITUDE")
 POSITION_STREAMS = ("LOCAL_POSITION_NED",)
@@ -53,6 +45,7 @@ class VehicleReport:
     armed: bool
     system_status: int
     signed: bool
+    flight_stack: str = "PX4"                     # whose modes and parameters (offboard.link.stack)
     version: str | None = None                    # flight software, from AUTOPILOT_VERSION
     capabilities: list[str] = field(default_factory=list)
     output_modes: dict[str, bool] = field(default_factory=dict)   # offboard output mode -> taken
@@ -80,9 +73,10 @@ class VehicleReport:
                  f"streams (measured over {self.listen_s:g} s):"]
         lines += [f"  {name:<28}{hz:8.1f} Hz" for name, hz in sorted(self.streams_hz.items())]
         lines.append("parameters:")
+        why = stack_named(self.flight_stack).params
         for name, value in self.params.items():
             shown = "not served" if value is None else f"{value:g}"
-            lines.append(f"  {name:<18}{shown:>10}   {PARAMS.get(name, '')}")
+            lines.append(f"  {name:<18}{shown:>10}   {why.get(name, '')}")
         if self.prearm_ok is not None:
             lines.append(f"pre-arm checks: {'pass' if self.prearm_ok else 'FAIL'}")
         lines += [f"note: {n}" for n in self.notes]
@@ -115,16 +109,8 @@ def readiness(report: VehicleReport) -> tuple[list[str], list[str]]:
                      "--mode attitude")
     if report.prearm_ok is False:
         problems.append("the vehicle reports failing pre-arm checks (SYS_STATUS): see its ground station")
-    loss = report.params.get("COM_OF_LOSS_T")
-    if loss is not None:
-        notes.append(f"offboard loss: after {loss:g} s without setpoints the vehicle's own failsafe acts"
-                     + (f" (COM_OBL_RC_ACT {report.params['COM_OBL_RC_ACT']:g})"
-                        if report.params.get("COM_OBL_RC_ACT") is not None else ""))
-    rcl = report.params.get("COM_RCL_EXCEPT")
-    if rcl is not None and not int(rcl) & RCL_EXCEPT_OFFBOARD:
-        notes.append("COM_RCL_EXCEPT has no bit 2 (4): an RC loss during OFFBOARD triggers the RC-loss "
-                     "failsafe; without an RC set COM_RCL_EXCEPT to 4 (or COM_RC_IN_MODE to 4)")
-    return problems, notes
+    stack_problems, stack_notes = stack_named(report.flight_stack).readiness(report.params)
+    return problems + stack_problems, notes + stack_notes
 
 
 def custom_version(raw) -> str:
@@ -139,18 +125,12 @@ def custom_version(raw) -> str:
     return f" (git {data[::-1].hex()})"      # PX4 packs the hash's first bytes little-endian
 
 
-def decode_param_value(value: float, param_type: int) -> float:
-    """A PARAM_VALUE's value: integer types come bytewise in the float field (PX4)."""
-    if param_type in INT_PARAM_TYPES:
-        return float(struct.unpack("<i", struct.pack("<f", value))[0])
-    return float(value)
-
-
 class _Collector:
     """Counts the vehicle's messages by type and keeps AUTOPILOT_VERSION, PARAM_VALUEs, SYS_STATUS."""
 
     def __init__(self, transport):
         self.transport = transport
+        self.bytewise = True          # PX4's encoding until the HEARTBEAT names a cast-encoding stack
         self.counts: dict[str, int] = {}
         self.counting = False
         self.version = None
@@ -170,8 +150,7 @@ class _Collector:
             if t == "AUTOPILOT_VERSION":
                 self.version = msg
             elif t == "PARAM_VALUE":
-                name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
-                self.params[name.rstrip("\x00")] = decode_param_value(msg.param_value, msg.param_type)
+                self.params[param_name(msg)] = decode_param_value(msg.param_value, msg.param_type, self.bytewise)
             elif t == "SYS_STATUS":
                 self.sys_status = msg
             elif t == "HEARTBEAT":
@@ -197,15 +176,17 @@ def inspect_vehicle(connection: str, listen_s: float = 3.0, timeout_s: float = 1
     tr.open()
     try:
         st = tr.wait_heartbeat(timeout_s)
+        stack = st.stack
         with col.lock:
             col.counting = True
+            col.bytewise = stack.params_bytewise
         t0 = time.monotonic()
         commander.command_long(REQUEST_MESSAGE, (float(MSG_ID_AUTOPILOT_VERSION),), "REQUEST_MESSAGE "
                                "AUTOPILOT_VERSION", retries=2)
         from pymavlink.dialects.v20 import common as mavlink
 
         def ask_params() -> None:
-            for name in PARAMS:
+            for name in stack.params:
                 if name not in col.params:
                     tr.send(mavlink.MAVLink_param_request_read_message(
                         tr.target_system, tr.target_component or 1, name.encode("ascii"), -1))
@@ -229,16 +210,15 @@ def inspect_vehicle(connection: str, listen_s: float = 3.0, timeout_s: float = 1
     report = VehicleReport(
         connection=connection, system_id=st.system_id, component_id=st.component_id,
         vehicle_type=int(hb.type), autopilot=autopilot_name(int(hb.autopilot)),
-        mode=Px4Mode.from_custom_mode(int(hb.custom_mode)).name,
+        mode=stack.decode_mode(int(hb.custom_mode)).name,
         armed=bool(hb.base_mode & MODE_FLAG_SAFETY_ARMED), system_status=int(hb.system_status),
-        signed=st.signed,
+        signed=st.signed, flight_stack=stack.name,
         version=(version_string(int(version.flight_sw_version)) + custom_version(version.flight_custom_version)
                  if version is not None else None),
         capabilities=capability_names(caps),
-        output_modes=(output_modes_taken(int(hb.autopilot), caps)
-                      if version is not None else {}),
+        output_modes=stack.output_modes(caps) if version is not None else {},
         streams_hz={k: round(v / elapsed, 1) for k, v in sorted(counts.items())}, listen_s=round(elapsed, 2),
-        params={name: params.get(name) for name in PARAMS},
+        params={name: params.get(name) for name in stack.params},
         prearm_ok=(bool(sys_status.onboard_control_sensors_health & MAV_SYS_STATUS_PREARM_CHECK)
                    if sys_status is not None and sys_status.onboard_control_sensors_present
                    & MAV_SYS_STATUS_PREARM_CHECK else None))

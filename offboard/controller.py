@@ -275,6 +275,13 @@ class Controller:
             self.t_min_n = self.ccfg.min_thrust_frac / self.thrust_per_n
             self.t_max_n = self.ccfg.max_thrust_frac / self.thrust_per_n
 
+    def adopt_hover_thrust(self, hover_thrust: float) -> None:
+        """The flight stack's own hover thrust (ArduCopter's MOT_THST_HOVER), before the flight:
+        the newton mapping and the hover-thrust estimate start from it."""
+        self.set_hover_thrust(hover_thrust)
+        if self.hover_estimator is not None:
+            self.hover_estimator = HoverThrustEstimator(hover_thrust, self.g, self.kv_m)
+
     def thrust_n(self, normalised: float) -> float:
         """The collective (N) a normalised wire thrust stands for (inverse of the mapping)."""
         return normalised / self.thrust_per_n

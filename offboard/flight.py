@@ -10,6 +10,11 @@ Sequence (each step checks the COMMAND_ACK *and* what the next HEARTBEAT says):
 5. ``takeoff``: a smooth climb to the first reference, then ``settle_s`` there;
 6. ``track``: the trajectory, its time on the vehicle's clock (time_boot_ms), so lockstep and
    ``--speed N`` simulation fly the same path;
+(ArduCopter, :mod:`offboard.link.ardupilot`: its parameters read first, GUID_OPTIONS checked,
+the hover thrust taken from MOT_THST_HOVER; then 4 before 3, GUIDED_NOGPS on the ground then
+arming in it, and its LAND mode lands and disarms it: the vehicle's flight stack,
+:mod:`offboard.link.stack`, decides the modes and the order.)
+
 7. ``land``: a smooth descent, the last metre handed to the vehicle's AUTO.LAND when it has a
    land detector (else into the ground under our control); ``touchdown`` when its land detector
    says so (idle thrust, no attitude commands); ``disarm``, asked, never forced unless
@@ -34,6 +39,7 @@ ends at once (:class:`Interrupt`).
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import enum
 import math
 import sys
@@ -50,8 +56,8 @@ from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat, trajec
 from .link import CommandResult, Link, LinkError, NoHeartbeatError, VehicleStatus
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
-from .link.px4 import (ACK_TEMPORARILY_REJECTED, CAP_FTP, LAND as LAND_MODE, OFFBOARD, ack_name, version_string,
-                      mode_refusal)
+from .link.px4 import CAP_FTP, PX4_STACK, ack_name, version_string
+from .link.stack import FlightStack, Preflight
 from .loop import GarbageOffPath, LoopStats, Pacer
 from .state import AttitudeSetpoint, Setpoint
 from .trajectory import Brake, Reference, Then, Trajectory, hold_reference
@@ -85,6 +91,7 @@ DISARM_RETRY_S = 1.0
 DISARM_TIMEOUT_S = 12.0
 LAND_DETECT_TIMEOUT_S = 6.0
 CAPABILITY_TIMEOUT_S = 3.0     # s to wait for AUTOPILOT_VERSION
+PARAM_TIMEOUT_S = 5.0          # s to wait for the parameters the flight depends on (ArduCopter's)
 # The loop runs on each state as it arrives when the vehicle streams slower than this share of
 # the asked rate (measured during prestream).
 STATE_RATE_SHORT = 0.9
@@ -199,6 +206,16 @@ def idle_info(controller: Controller, sp: Setpoint) -> StepInfo:
                     error_names=controller.error_names, command_names=controller.command_names)
 
 
+def cancel_angle_boost(sp: Setpoint, attitude_quat) -> Setpoint:
+    """``sp`` with its collective multiplied by cos(tilt) of ``attitude_quat`` (w, x, y, z; the
+    vertical component of the body z axis, 1 - 2 (x^2 + y^2)): ArduPilot's angle boost divides
+    the thrust by the cosine of the current tilt before the motors, so the collective the
+    vehicle makes is the one the law asked for."""
+    _, x, y, _ = attitude_quat
+    cos_tilt = min(1.0, max(0.1, 1.0 - 2.0 * (float(x) * float(x) + float(y) * float(y))))
+    return dataclasses.replace(sp, thrust=sp.thrust * cos_tilt)
+
+
 class Flight:
     """One flight over ``link`` with ``controller``; :meth:`run` returns a :class:`FlightResult`.
 
@@ -206,7 +223,11 @@ class Flight:
     ``connected``: the link is already connected (a flight again after a reconnect,
     :mod:`offboard.reconnect`): skip the connect, wait for a state newer than the last one.
     ``t0_s``: the ``time.monotonic()`` the events' times count from (default: now), so the
-    flights of one session share one time base in events.csv.
+    flights of one session share one time base in events.csv. ``set_params``: vehicle parameters
+    to set before the flight (``--set-guid-options``: ArduCopter's GUID_OPTIONS).
+
+    The vehicle's flight stack (:mod:`offboard.link.stack`, from its HEARTBEAT) decides the mode
+    flown in, the handshake's order, the landing and the parameters read before arming.
 
     The flight is one loop over fresh states (:meth:`_loop`): each step computes and sends its
     setpoint, then checks and logs, then runs the step of its phase (``_prestream`` ... ``_disarm``,
@@ -216,7 +237,8 @@ class Flight:
     def __init__(self, link: Link, controller: Controller, fc: FlightConfig, trajectory: str,
                  rate_hz: float, sync_state: bool = False, log=None,
                  trajectory_options: dict | None = None, echo: Callable[[str], None] | None = None,
-                 connected: bool = False, force_disarm: bool = False, t0_s: float | None = None):
+                 connected: bool = False, force_disarm: bool = False, t0_s: float | None = None,
+                 set_params: dict[str, float] | None = None):
         self.link, self.controller, self.fc = link, controller, fc
         self.mode: str = controller.mode
         self.trajectory_spec = trajectory
@@ -227,7 +249,11 @@ class Flight:
         self.echo = echo or (lambda s: print(s, file=sys.stderr, flush=True))
         self.connected = connected
         self.force_disarm = force_disarm
+        self.set_params: dict[str, float] = dict(set_params or {})
         self.result = FlightResult(ExitReason.COMPLETE)
+        # The vehicle's flight stack (from its HEARTBEAT at connect): its modes, handshake, landing.
+        self.stack: FlightStack = PX4_STACK
+        self._cancel_angle_boost = False          # multiply the wire thrust by cos(tilt) (ArduPilot)
         self.stats = LoopStats(period_s=1.0 / self.rate_hz)
         self._t_wall0: float = time.monotonic() if t0_s is None else float(t0_s)
         # Signals, and the worker thread commands run on.
@@ -336,14 +362,17 @@ class Flight:
                 st = link.connect(fc.connect_timeout_s)
             except (NoHeartbeatError, LinkError) as e:
                 raise _Stop(ExitReason.NO_HEARTBEAT, str(e)) from None
+        self.stack = st.stack
         self._say("connect", f"vehicle system {st.system_id} component {st.component_id}, mode "
-                  f"{st.mode.name}, {'armed' if st.armed else 'disarmed'} (link {link.name})")
+                  f"{st.mode.name}, {'armed' if st.armed else 'disarmed'} (link {link.name})"
+                  + (f", {self.stack.name}" if self.stack is not PX4_STACK else ""))
         for s in link.request_streams(self.rate_hz):
             line = f"{s.message} at {s.rate_hz:g} Hz: {s.result.describe()}"
             self.result.streams.append(line)
             if not s.result.ok:
                 self._say("warning", line + " (continuing with what the vehicle sends)")
         self._check_mode_capability(st)
+        self._preflight()
         first = link.wait_fresh(seen.mark if seen is not None else None, fc.connect_timeout_s)
         if first is None:
             raise _Stop(ExitReason.STALE_STATE,
@@ -385,22 +414,58 @@ class Flight:
         AUTOPILOT_VERSION capabilities); a vehicle that does not answer is flown, with a warning."""
         events = self.link.events
         events.on_text = self._on_vehicle_text
+        stack = self.stack
+        if stack is not PX4_STACK and self.link.name == "mavsdk":
+            raise _Stop(ExitReason.REFUSED, f"refused before arming: --link mavsdk flies PX4 only (its offboard "
+                        f"plugin); fly {stack.name} with --link pymavlink")
         av = self.link.autopilot_version(CAPABILITY_TIMEOUT_S)
         if av is None:
             self._event("events", events.without_metadata("no AUTOPILOT_VERSION"))
+            why = stack.mode_refusal(self.mode, None, autopilot=st.autopilot)
+            if why:
+                raise _Stop(ExitReason.REFUSED, f"refused before arming: {why}")
             self._say("warning", f"the vehicle sent no AUTOPILOT_VERSION within {CAPABILITY_TIMEOUT_S:g} s: cannot "
                       f"tell whether it takes --mode {self.mode}; flying it")
             return
-        if int(av.capabilities) & CAP_FTP:
+        if stack.has_events and int(av.capabilities) & CAP_FTP:
             self._say("events", events.load(CAPABILITY_TIMEOUT_S))
         else:
-            self._event("events", events.without_metadata("the vehicle does not claim MAVLink FTP"))
+            self._event("events", events.without_metadata(
+                "the vehicle does not claim MAVLink FTP" if stack.has_events
+                else f"{stack.name} speaks no EVENT protocol (its reasons come as STATUSTEXT)"))
         version = version_string(int(av.flight_sw_version))
         self.result.vehicle = {"autopilot": st.autopilot, "capabilities": int(av.capabilities),
                                "flight_sw_version": version}
-        why = mode_refusal(self.mode, int(av.capabilities), st.autopilot, version)
+        why = stack.mode_refusal(self.mode, int(av.capabilities), version, autopilot=st.autopilot)
         if why:
             raise _Stop(ExitReason.REFUSED, f"refused before arming: {why}")
+
+    def _preflight(self) -> None:
+        """The parameters the flight depends on (the stack's :attr:`~FlightStack.preflight_params`,
+        none for PX4), set first when asked (``set_params``); refused before arming when they do
+        not fit; the hover thrust and the angle boost taken from them."""
+        stack = self.stack
+        for name, value in self.set_params.items():
+            got = self.link.write_param(name, value, PARAM_TIMEOUT_S)
+            if got != float(value):
+                raise _Stop(ExitReason.REFUSED, f"refused before arming: could not set {name} = {value:g} on the "
+                            f"vehicle (it {'says ' + format(got, 'g') if got is not None else 'did not answer'})")
+            self._say("params", f"set {name} = {value:g} on the vehicle")
+        if not stack.preflight_params:
+            return
+        values = self.link.read_params(stack.preflight_params, PARAM_TIMEOUT_S)
+        self.result.vehicle["params"] = values
+        pre: Preflight = stack.preflight(values, self.mode)
+        if pre.refusal:
+            raise _Stop(ExitReason.REFUSED, f"refused before arming: {pre.refusal}")
+        if pre.hover_thrust is not None:
+            self.controller.adopt_hover_thrust(pre.hover_thrust)
+        self._cancel_angle_boost = pre.cancel_angle_boost
+        self._say("params", ", ".join(f"{k} {'not served' if v is None else format(v, 'g')}" for k, v in values.items())
+                  + (f"; newtons to thrust through hover thrust {pre.hover_thrust:.3f}" if pre.hover_thrust else "")
+                  + ("; angle boost cancelled" if pre.cancel_angle_boost else ""))
+        for note in pre.notes:
+            self._event("note", note)
 
     # --- the loop ----------------------------------------------------------------------------------
 
@@ -444,6 +509,8 @@ class Flight:
                     sp = ctl.command(state, ref, dt)
                 except ControllerError as e:
                     raise _Stop(ExitReason.NOT_FINITE, str(e)) from None
+                if self._cancel_angle_boost:
+                    sp = cancel_angle_boost(sp, state.attitude_quat)
             elif self._phase in (Phase.TOUCHDOWN, Phase.DISARM) and self.mode == "attitude":
                 # On the ground: zero thrust and the attitude it has, so nothing is corrected
                 # against the ground (a level command on a slope tips it).
@@ -590,17 +657,24 @@ class Flight:
         if self._wall_in_phase() < self.fc.pre_stream_s:
             return None
         self._measure_state_rate()
+        if self.stack.mode_before_arming:        # ArduCopter: into GUIDED_NOGPS on the ground, then arm in it
+            self._mode_resends = 0
+            self._ask(self.link.set_mode, self.stack.offboard_mode, OFFBOARD_RETRIES)
+            return Phase.OFFBOARD
         self._ask(self._arm_until_accepted)
         return Phase.ARM
 
     def _arm(self, s: StateSample, st: VehicleStatus) -> Phase | None:
-        """The arm command answered (not refused), the HEARTBEAT must show armed; then OFFBOARD."""
+        """The arm command answered (not refused), the HEARTBEAT must show armed; then OFFBOARD
+        (a stack that switches first: take off, in its offboard mode)."""
         if not self._answered("arming"):
             return None
         if st.armed:
             self._say("armed", "armed")
+            if self.stack.mode_before_arming:
+                return self._take_off(st)
             self._mode_resends = 0
-            self._ask(self.link.set_mode, OFFBOARD, OFFBOARD_RETRIES)
+            self._ask(self.link.set_mode, self.stack.offboard_mode, OFFBOARD_RETRIES)
             return Phase.OFFBOARD
         if time.monotonic() > self._confirm_deadline:
             raise _Stop(ExitReason.REFUSED, "arming was sent (accepted, or its ACK lost) but the HEARTBEAT never "
@@ -608,24 +682,33 @@ class Flight:
         return None
 
     def _offboard(self, s: StateSample, st: VehicleStatus) -> Phase | None:
-        """DO_SET_MODE OFFBOARD answered (not refused), the HEARTBEAT must show it; then take off."""
-        if not self._answered("switching to OFFBOARD"):
+        """DO_SET_MODE OFFBOARD (the stack's offboard mode) answered (not refused), the HEARTBEAT
+        must show it; then take off (a stack that switches first: arm)."""
+        offboard = self.stack.offboard_mode
+        if not self._answered(f"switching to {offboard.name}"):
             return None
-        if st.mode == OFFBOARD and st.armed:
-            self._say("mode", "in OFFBOARD, taking off")
-            self.controller.reset(on_ground=True)
-            return Phase.TAKEOFF
+        if st.mode == offboard and self.stack.mode_before_arming and not st.armed:
+            self._say("mode", f"in {offboard.name}, arming")
+            self._ask(self._arm_until_accepted)
+            return Phase.ARM
+        if st.mode == offboard and st.armed:
+            return self._take_off(st)
         if time.monotonic() <= self._confirm_deadline:
             return None
         if self._mode_resends < OFFBOARD_RESENDS:
             # On a lossy link the command (or the switch) may not have arrived although no ACK
             # said no: ask again before calling it a refusal.
             self._mode_resends += 1
-            self._ask(self.link.set_mode, OFFBOARD, OFFBOARD_RETRIES)
+            self._ask(self.link.set_mode, offboard, OFFBOARD_RETRIES)
             return None
-        raise _Stop(ExitReason.REFUSED, f"OFFBOARD was sent (accepted, or its ACK lost) but the HEARTBEAT shows "
+        raise _Stop(ExitReason.REFUSED, f"{offboard.name} was sent (accepted, or its ACK lost) but the HEARTBEAT shows "
                     f"{st.mode.name} ({'armed' if st.armed else 'disarmed'}); check that "
                     "setpoints reach the vehicle")
+
+    def _take_off(self, st: VehicleStatus) -> Phase:
+        self._say("mode", f"in {st.mode.name}, taking off")
+        self.controller.reset(on_ground=True)
+        return Phase.TAKEOFF
 
     def _takeoff(self, s: StateSample, st: VehicleStatus) -> Phase | None:
         """The climb, then settle_s at the top; then track."""
@@ -667,6 +750,8 @@ class Flight:
             return Phase.DONE
         if not (agreed or wall >= LAND_DETECT_TIMEOUT_S):
             return None
+        if self.stack.disarms_after_landing and self._handover == "done" and wall < DISARM_TIMEOUT_S:
+            return None      # its land mode disarms it (ArduCopter's LAND): asked only if it does not
         self.result.touchdown["land_detector_s"] = wall if agreed else None
         if not agreed:
             self._say("warning", f"the vehicle's land detector has not said landed {LAND_DETECT_TIMEOUT_S:g} s "
@@ -733,14 +818,16 @@ class Flight:
         return self._confirm_deadline < math.inf
 
     def _arm_until_accepted(self) -> CommandResult:
-        """Arm, retrying while the vehicle says "temporarily rejected" (estimator settling) and
-        while no ACK comes at all (a lossy link eats commands as well as ACKs; arming an armed
-        vehicle again is harmless), until arm_timeout_s."""
+        """Arm, retrying while the vehicle says "not yet" (PX4: temporarily rejected, estimator
+        settling; ArduCopter: failed, pre-arm checks not passing yet) and while no ACK comes at
+        all (a lossy link eats commands as well as ACKs; arming an armed vehicle again is
+        harmless), until arm_timeout_s."""
         deadline = time.monotonic() + self.fc.arm_timeout_s
+        not_yet = self.stack.arm_not_yet_results
         while True:
             res = self.link.arm(True, retries=1)
             if res.ok or time.monotonic() >= deadline or self._finished.is_set() or (
-                    res.result is not None and res.result != ACK_TEMPORARILY_REJECTED):
+                    res.result is not None and res.result not in not_yet):
                 return res
             if res.result is None:
                 st = self.link.status()
@@ -780,11 +867,12 @@ class Flight:
     def _check_mode(self, st: VehicleStatus, ph: Phase) -> None:
         if ph in (Phase.TOUCHDOWN, Phase.DISARM):
             return      # the vehicle may disarm by itself once it detects the landing
-        if ph is Phase.LAND and (self._handover == "pending" and (st.mode == OFFBOARD and st.armed
-                                                                  or st.mode == LAND_MODE)
-                                 or self._handover == "done" and st.mode == LAND_MODE):
+        offboard, land = self.stack.offboard_mode, self.stack.land_mode
+        if ph is Phase.LAND and (self._handover == "pending" and (st.mode == offboard and st.armed
+                                                                  or st.mode == land)
+                                 or self._handover == "done" and st.mode == land):
             return      # our handover to its AUTO.LAND
-        if st.mode != OFFBOARD or not st.armed:
+        if st.mode != offboard or not st.armed:
             raise _Stop(ExitReason.MODE_LOST,
                         f"the vehicle is now in {st.mode.name}, {'armed' if st.armed else 'disarmed'} "
                         f"during {ph.value}; not fighting it: stopped commanding")
@@ -813,28 +901,29 @@ class Flight:
         res = self._done()
         if res is not None:
             if not res.ok and res.result is not None:
-                return self._own_landing(f"the vehicle refused AUTO.LAND ({res.describe()})")
+                return self._own_landing(f"the vehicle refused {self.stack.land_mode.name} ({res.describe()})")
             self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
-        if st.mode == LAND_MODE:            # (a quick vehicle may already have landed and disarmed)
+        land = self.stack.land_mode
+        if st.mode == land:                 # (a quick vehicle may already have landed and disarmed)
             self._handover = "done"
             self._handover_wall = time.monotonic()
             self.result.touchdown["handover_height_m"] = float(self._home.position_ned_m[2] - s.state.position_ned_m[2])
             self._say("land", f"handed the last {self.result.touchdown['handover_height_m']:.2f} m to the "
-                      "vehicle's AUTO.LAND")
+                      f"vehicle's {land.name}")
         elif time.monotonic() > self._confirm_deadline:
-            return self._own_landing(f"the HEARTBEAT never showed AUTO.LAND (it shows {st.mode.name})")
+            return self._own_landing(f"the HEARTBEAT never showed {land.name} (it shows {st.mode.name})")
         return None
 
     def _landed_by_vehicle(self, s: StateSample, st: VehicleStatus) -> Phase | None:
         """The vehicle's AUTO.LAND lands it: touchdown when its land detector says so."""
         if st.landed_state == LANDED_STATE_ON_GROUND or not st.armed:
-            self.result.touchdown.update({"by": "the vehicle's land detector (AUTO.LAND)",
+            self.result.touchdown.update({"by": f"the vehicle's land detector ({self.stack.land_mode.name})",
                                           "height_m": float(self._home.position_ned_m[2] - s.state.position_ned_m[2]),
                                           "landed_state": st.landed_state})
             self._say("touchdown", "touchdown (the vehicle's land detector)")
             return Phase.TOUCHDOWN
         if time.monotonic() - self._handover_wall > LAND_BY_VEHICLE_TIMEOUT_S:
-            raise _Stop(ExitReason.REFUSED, f"the vehicle's AUTO.LAND has not landed in {LAND_BY_VEHICLE_TIMEOUT_S:g} s "
+            raise _Stop(ExitReason.REFUSED, f"the vehicle's {self.stack.land_mode.name} has not landed in {LAND_BY_VEHICLE_TIMEOUT_S:g} s "
                         f"(landed_state {st.landed_state}); take over from the ground station")
         return None
 

@@ -23,7 +23,6 @@ from typing import Callable
 
 from .flight import ExitReason, Flight, FlightResult, Interrupt
 from .link import Link
-from .link.px4 import OFFBOARD
 
 RETRY_REASONS = frozenset({ExitReason.STALE_STATE, ExitReason.VEHICLE_LOST})
 HEARTBEAT_FRESH_S = 1.5      # the vehicle sends HEARTBEAT at 1 Hz
@@ -99,7 +98,7 @@ class Session:
                 self._stop.wait(POLL_S)
             st = link.status()
             hb_ok = st is not None and st.heartbeat_age_s < HEARTBEAT_FRESH_S
-            if fresh_state and hb_ok and not st.armed and st.mode != OFFBOARD:
+            if fresh_state and hb_ok and not st.armed and st.mode != st.stack.offboard_mode:
                 return ""
         st = link.status()
         if st is None or st.heartbeat_age_s >= HEARTBEAT_FRESH_S:

@@ -1,5 +1,5 @@
 """What both link backends stand on: one transport, commander, state assembler and event reader,
-the counters as a snapshot, the stream requests and PX4's modes as commands.
+the counters as a snapshot, the stream requests and the vehicle's modes (its flight stack's, offboard.link.stack) as commands.
 
 A backend adds only what differs: :class:`~offboard.link.pymavlink_link.PymavlinkLink` decodes
 the state itself and sends its own setpoint frames; :class:`~offboard.link.mavsdk_link.MavsdkLink`
@@ -16,9 +16,11 @@ from .commander import ACK_TIMEOUT_S, Commander
 from .counters import LinkCounters
 from .interface import CommandResult, StreamResult, VehicleStatus
 from .px4 import (CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_LAND, CMD_SET_MESSAGE_INTERVAL,
-                  FORCE_ARM_MAGIC, HOLD, LAND, MODE_FLAG_CUSTOM_MODE_ENABLED, SET_MODE_FINAL_ACK_S, Px4Mode)
+                  FORCE_ARM_MAGIC, MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_STACK, SET_MODE_FINAL_ACK_S)
+from .stack import FlightMode, FlightStack
 from .transport import Transport
 from .vehicle_events import VehicleEvents
+from .vehicle_params import VehicleParams
 
 # The streams asked for (SET_MESSAGE_INTERVAL): name, message id, fixed rate (Hz; None: the loop's).
 STREAMS = (("ATTITUDE_QUATERNION", mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, None),
@@ -36,6 +38,7 @@ class LinkCore:
         self.assembler = StateAssembler(counters=self.transport.counters)
         self.commander = Commander(self.transport)
         self.events = VehicleEvents(self.transport, self.commander)   # EVENT messages in words
+        self._vehicle_params: VehicleParams | None = None             # its parameters, once asked for
 
     @property
     def counters(self) -> LinkCounters:
@@ -50,6 +53,19 @@ class LinkCore:
 
     def close(self) -> None:
         self.transport.close()
+
+    def _params(self) -> VehicleParams:
+        if self._vehicle_params is None:
+            self._vehicle_params = VehicleParams(self.transport, self.stack.params_bytewise)
+        return self._vehicle_params
+
+    def read_params(self, names, timeout_s: float) -> dict[str, float | None]:
+        """The vehicle's values of ``names`` (None: not answered within ``timeout_s``)."""
+        return self._params().read(names, timeout_s)
+
+    def write_param(self, name: str, value: float, timeout_s: float) -> float | None:
+        """Set an integer parameter on the vehicle; the value it then reports (None: no answer)."""
+        return self._params().write(name, value, timeout_s)
 
     def status(self) -> VehicleStatus | None:
         return self.transport.status()
@@ -86,8 +102,14 @@ class LinkCore:
     def stop_setpoints(self) -> None:
         """Nothing to stop by default: a backend that sends a setpoint only when asked sends none."""
 
-    def set_mode(self, mode: Px4Mode, retries: int = 3) -> CommandResult:
-        return self.command_long(CMD_DO_SET_MODE, (MODE_FLAG_CUSTOM_MODE_ENABLED, mode.main, mode.sub),
+    @property
+    def stack(self) -> FlightStack:
+        """The connected vehicle's flight stack (PX4 until its HEARTBEAT says otherwise)."""
+        st = self.status()
+        return st.stack if st is not None else PX4_STACK
+
+    def set_mode(self, mode: FlightMode, retries: int = 3) -> CommandResult:
+        return self.command_long(CMD_DO_SET_MODE, (MODE_FLAG_CUSTOM_MODE_ENABLED, *mode.do_set_mode_params),
                                  what=f"set mode {mode.name}", retries=retries, final_ack_s=SET_MODE_FINAL_ACK_S)
 
     def arm(self, arm: bool, force: bool = False, retries: int = 3) -> CommandResult:
@@ -97,7 +119,7 @@ class LinkCore:
                                  retries=retries)
 
     def land(self, retries: int = 2) -> CommandResult:
-        r = self.set_mode(LAND, retries=retries)
+        r = self.set_mode(self.stack.land_mode, retries=retries)
         if r.ok or r.result is None:
             return r
         # Some stacks take NAV_LAND but not a mode change to AUTO.LAND.
@@ -105,4 +127,4 @@ class LinkCore:
                                  what="land (NAV_LAND)", retries=retries)
 
     def hold(self, retries: int = 2) -> CommandResult:
-        return self.set_mode(HOLD, retries=retries)
+        return self.set_mode(self.stack.hold_mode, retries=retries)

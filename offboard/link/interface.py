@@ -11,7 +11,9 @@ from typing import Any, Callable, Protocol
 from ..state import Setpoint
 from .assembler import StateSample
 from .counters import LinkCounters
-from .px4 import Px4Mode, ack_name, refusal_hint
+from .px4 import ack_name, refusal_hint
+from .stack import FlightMode, FlightStack
+from .stacks import flight_stack
 
 FrameSink = Callable[[bytes, float], None]
 
@@ -51,7 +53,7 @@ class VehicleStatus:
 
     system_id: int
     component_id: int
-    mode: Px4Mode
+    mode: FlightMode                     # custom_mode as the vehicle's stack numbers it (Px4Mode, CopterMode)
     armed: bool
     system_status: int
     heartbeat_age_s: float
@@ -59,6 +61,11 @@ class VehicleStatus:
     last_text: str = ""                  # newest STATUSTEXT (or EVENT in words), for error messages
     autopilot: int = 0                   # HEARTBEAT autopilot type (MAV_AUTOPILOT: 12 PX4, 3 ArduPilot)
     signed: bool = False                 # the vehicle's HEARTBEAT carries a MAVLink 2 signature
+
+    @property
+    def stack(self) -> FlightStack:
+        """The flight stack the HEARTBEAT's autopilot names (offboard.link.stack)."""
+        return flight_stack(self.autopilot)
 
 
 @dataclass(frozen=True)
@@ -102,14 +109,14 @@ class Link(Protocol):
     def stop_setpoints(self) -> None:
         """No setpoint leaves this process from now on (until the next send_setpoint)."""
 
-    def set_mode(self, mode: Px4Mode, retries: int = 3) -> CommandResult: ...
+    def set_mode(self, mode: FlightMode, retries: int = 3) -> CommandResult: ...
 
     def arm(self, arm: bool, force: bool = False, retries: int = 3) -> CommandResult: ...
 
     def land(self, retries: int = 2) -> CommandResult:
-        """Ask the vehicle to land by itself (AUTO.LAND)."""
+        """Ask the vehicle to land by itself (its stack's land mode: PX4 AUTO.LAND, ArduCopter LAND)."""
 
     def hold(self, retries: int = 2) -> CommandResult:
-        """Ask the vehicle to hold position by itself (AUTO.LOITER)."""
+        """Ask the vehicle to hold position by itself (PX4 AUTO.LOITER, ArduCopter LOITER)."""
 
     def close(self) -> None: ...

@@ -71,6 +71,11 @@ class Px4Mode:
         return (self.main << 16) | (self.sub << 24)
 
     @property
+    def do_set_mode_params(self) -> tuple[float, float]:
+        """MAV_CMD_DO_SET_MODE's param2, param3 for this mode (main mode, sub mode)."""
+        return float(self.main), float(self.sub)
+
+    @property
     def name(self) -> str:
         main = MAIN_NAMES.get(self.main, f"main{self.main}")
         if self.main == MAIN_AUTO:
@@ -162,3 +167,57 @@ def output_modes_taken(autopilot: int, capabilities: int) -> dict[str, bool]:
     """Which offboard output modes a flight stack takes, from its AUTOPILOT_VERSION
     ``capabilities`` (see :func:`mode_refusal`, the one rule)."""
     return {mode: mode_refusal(mode, capabilities, autopilot) is None for mode in MODE_CAPABILITY}
+
+
+# --- PX4 as a flight stack (offboard.link.stack) ---------------------------------------------------------
+
+from .stack import FlightStack  # noqa: E402
+
+RCL_EXCEPT_OFFBOARD = 4         # COM_RCL_EXCEPT bit 2: an RC loss in OFFBOARD is not a failsafe
+
+
+class Px4Stack(FlightStack):
+    """PX4: arm, then OFFBOARD (setpoints must already stream); AUTO.LAND lands, offboard asks
+    for the disarm; EVENTs in words from its metadata; COM_OF_LOSS_T decides the offboard loss."""
+
+    name = "PX4"
+    autopilot = MAV_AUTOPILOT_PX4
+    offboard_mode = OFFBOARD
+    land_mode = LAND
+    hold_mode = HOLD
+    has_events = True
+    params_bytewise = True
+    params = {
+        "COM_OF_LOSS_T": "s without setpoints before the offboard-loss failsafe",
+        "COM_OBL_RC_ACT": "what the offboard-loss failsafe does (PX4: 0 position, 1 altitude, 2 manual, "
+                          "3 return, 4 land, 5 hold)",
+        "COM_RCL_EXCEPT": "bit 2 (4): an RC loss in OFFBOARD is not a failsafe",
+        "COM_RC_IN_MODE": "RC input (4: none, the companion alone)",
+        "COM_DISARM_PRFLT": "s armed on the ground before it disarms by itself",
+    }
+    setpoint_loss = "after COM_OF_LOSS_T s without setpoints, the COM_OBL_RC_ACT failsafe"
+
+    def decode_mode(self, custom_mode: int) -> Px4Mode:
+        return Px4Mode.from_custom_mode(custom_mode)
+
+    def mode_refusal(self, mode: str, capabilities: int | None, version: str = "",
+                     autopilot: int | None = None) -> str | None:
+        if capabilities is None:
+            return None
+        return mode_refusal(mode, capabilities, MAV_AUTOPILOT_PX4 if autopilot is None else autopilot, version)
+
+    def readiness(self, values: dict[str, float | None]) -> tuple[list[str], list[str]]:
+        notes = []
+        loss = values.get("COM_OF_LOSS_T")
+        if loss is not None:
+            notes.append(f"offboard loss: after {loss:g} s without setpoints the vehicle's own failsafe acts"
+                         + (f" (COM_OBL_RC_ACT {values['COM_OBL_RC_ACT']:g})"
+                            if values.get("COM_OBL_RC_ACT") is not None else ""))
+        rcl = values.get("COM_RCL_EXCEPT")
+        if rcl is not None and not int(rcl) & RCL_EXCEPT_OFFBOARD:
+            notes.append("COM_RCL_EXCEPT has no bit 2 (4): an RC loss during OFFBOARD triggers the RC-loss "
+                         "failsafe; without an RC set COM_RCL_EXCEPT to 4 (or COM_RC_IN_MODE to 4)")
+        return [], notes
+
+
+PX4_STACK = Px4Stack()

@@ -12,7 +12,8 @@ import time
 from typing import Callable
 
 from .interface import VehicleStatus
-from .px4 import MAV_AUTOPILOT_INVALID, MODE_FLAG_SAFETY_ARMED, Px4Mode
+from .px4 import MAV_AUTOPILOT_INVALID, MODE_FLAG_SAFETY_ARMED
+from .stacks import flight_stack
 from .trust import PeerAdmission, coherent_state
 
 # HEARTBEAT types that are not a vehicle: GCS, onboard controller, gimbal, ADSB, camera...
@@ -137,7 +138,8 @@ class VehicleTracker:
         # The loop asks every step; decode each HEARTBEAT once (one tuple: atomic across threads).
         cache = self._status_cache
         if cache is None or cache[0] is not hb:
-            cache = (hb, hb.get_srcSystem(), hb.get_srcComponent(), Px4Mode.from_custom_mode(int(hb.custom_mode)),
+            cache = (hb, hb.get_srcSystem(), hb.get_srcComponent(),
+                     flight_stack(int(hb.autopilot)).decode_mode(int(hb.custom_mode)),
                      bool(hb.base_mode & MODE_FLAG_SAFETY_ARMED), int(hb.system_status), int(hb.autopilot))
             self._status_cache = cache
         _, sysid, compid, mode, armed, system_status, autopilot = cache
