@@ -223,8 +223,9 @@ class Flight:
     ``connected``: the link is already connected (a flight again after a reconnect,
     :mod:`offboard.reconnect`): skip the connect, wait for a state newer than the last one.
     ``t0_s``: the ``time.monotonic()`` the events' times count from (default: now), so the
-    flights of one session share one time base in events.csv. ``set_params``: vehicle parameters
-    to set before the flight (``--set-guid-options``: ArduCopter's GUID_OPTIONS).
+    flights of one session share one time base in events.csv. ``fix_params``: set the vehicle's
+    parameters the flight needs where they do not fit (``--set-guid-options``: ArduCopter's
+    GUID_OPTIONS bit 3) instead of refusing.
 
     The vehicle's flight stack (:mod:`offboard.link.stack`, from its HEARTBEAT) decides the mode
     flown in, the handshake's order, the landing and the parameters read before arming.
@@ -238,7 +239,7 @@ class Flight:
                  rate_hz: float, sync_state: bool = False, log=None,
                  trajectory_options: dict | None = None, echo: Callable[[str], None] | None = None,
                  connected: bool = False, force_disarm: bool = False, t0_s: float | None = None,
-                 set_params: dict[str, float] | None = None):
+                 fix_params: bool = False):
         self.link, self.controller, self.fc = link, controller, fc
         self.mode: str = controller.mode
         self.trajectory_spec = trajectory
@@ -249,7 +250,7 @@ class Flight:
         self.echo = echo or (lambda s: print(s, file=sys.stderr, flush=True))
         self.connected = connected
         self.force_disarm = force_disarm
-        self.set_params: dict[str, float] = dict(set_params or {})
+        self.fix_params = bool(fix_params)
         self.result = FlightResult(ExitReason.COMPLETE)
         # The vehicle's flight stack (from its HEARTBEAT at connect): its modes, handshake, landing.
         self.stack: FlightStack = PX4_STACK
@@ -442,18 +443,19 @@ class Flight:
 
     def _preflight(self) -> None:
         """The parameters the flight depends on (the stack's :attr:`~FlightStack.preflight_params`,
-        none for PX4), set first when asked (``set_params``); refused before arming when they do
-        not fit; the hover thrust and the angle boost taken from them."""
+        none for PX4), fixed when asked (``fix_params``); refused before arming when they do not
+        fit; the hover thrust and the angle boost taken from them."""
         stack = self.stack
-        for name, value in self.set_params.items():
+        if not stack.preflight_params:
+            return
+        values = self.link.read_params(stack.preflight_params, PARAM_TIMEOUT_S)
+        for name, value in (stack.preflight_fixes(values).items() if self.fix_params else ()):
             got = self.link.write_param(name, value, PARAM_TIMEOUT_S)
             if got != float(value):
                 raise _Stop(ExitReason.REFUSED, f"refused before arming: could not set {name} = {value:g} on the "
                             f"vehicle (it {'says ' + format(got, 'g') if got is not None else 'did not answer'})")
-            self._say("params", f"set {name} = {value:g} on the vehicle")
-        if not stack.preflight_params:
-            return
-        values = self.link.read_params(stack.preflight_params, PARAM_TIMEOUT_S)
+            self._say("params", f"set {name} = {value:g} on the vehicle (was {values[name]:g})")
+            values[name] = got
         self.result.vehicle["params"] = values
         pre: Preflight = stack.preflight(values, self.mode)
         if pre.refusal:

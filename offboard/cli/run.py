@@ -97,6 +97,10 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    help="after landing, if the vehicle still refuses to disarm (its land detector says "
                         "not landed) for 12 s, FORCE the disarm (param2 = 21196), overriding the flight "
                         "stack's safety check. Off by default: offboard only asks, and exits 4 if refused")
+    p.add_argument("--set-guid-options", action="store_true",
+                   help="ArduCopter: set GUID_OPTIONS bit 3 (8: SET_ATTITUDE_TARGET thrust is thrust, not a climb "
+                        "rate) on the vehicle before flying, keeping its other bits. Off by default: a vehicle "
+                        "without it is refused before arming")
 
 
 def add_vehicle_address_argument(p: argparse.ArgumentParser) -> None:
@@ -153,6 +157,7 @@ class FlightSetup:
     rate_hz: float
     controller: object
     force_disarm: bool = False      # --force-disarm: override a refused disarm after landing
+    fix_params: bool = False        # --set-guid-options: set the parameters the flight needs (ArduCopter)
     gains: str = ""          # which gains fly: the stored [gains] table or a fresh design, and why
 
 
@@ -208,7 +213,8 @@ def setup_flight(args) -> FlightSetup:
     check_trajectory(cfg, fc, trajectory, "--waypoints" if waypoints else "--trajectory" if args.trajectory
                      else "flight.trajectory")
     return FlightSetup(cfg, fc, mode, trajectory, rate_hz, controller,
-                       force_disarm=bool(getattr(args, "force_disarm", False)), gains=gains_in_use(cfg, design))
+                       force_disarm=bool(getattr(args, "force_disarm", False)), gains=gains_in_use(cfg, design),
+                       fix_params=bool(getattr(args, "set_guid_options", False)))
 
 
 def check_trajectory(cfg: Config, fc: FlightConfig, trajectory: str, flag: str = "--trajectory") -> None:
@@ -300,7 +306,7 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
             return Flight(link, setup.controller, setup.fc, setup.trajectory, setup.rate_hz,
                           sync_state=sync_state, log=log,
                           trajectory_options=setup.fc.options_for(setup.trajectory), echo=echo,
-                          connected=connected, force_disarm=setup.force_disarm,
+                          connected=connected, force_disarm=setup.force_disarm, fix_params=setup.fix_params,
                           t0_s=t_log0)     # one time base in events.csv across reconnects
 
         session = Session(link, make_flight, reconnect, reconnect_wait_s, say)

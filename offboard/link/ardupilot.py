@@ -124,6 +124,10 @@ class ArduCopterStack(FlightStack):
         return Preflight(refusal=refusal, hover_thrust=hover, cancel_angle_boost=boost is None or boost != 0,
                          notes=tuple(notes))
 
+    def preflight_fixes(self, values: dict[str, float | None]) -> dict[str, float]:
+        g = values.get("GUID_OPTIONS")
+        return {"GUID_OPTIONS": float(int(g) | GUID_OPTIONS_THRUST)} if g is not None and guid_options_refusal(g) else {}
+
     def readiness(self, values: dict[str, float | None]) -> tuple[list[str], list[str]]:
         problems, notes = [], []
         why = guid_options_refusal(values.get("GUID_OPTIONS"))

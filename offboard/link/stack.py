@@ -89,6 +89,11 @@ class FlightStack:
         """What the values of :attr:`params` (None: not served) mean for a flight in output ``mode``."""
         return Preflight()
 
+    def preflight_fixes(self, values: dict[str, float | None]) -> dict[str, float]:
+        """The parameter values that would make :meth:`preflight` accept ``values`` (what
+        ``--set-guid-options`` writes)."""
+        return {}
+
     def readiness(self, values: dict[str, float | None]) -> tuple[list[str], list[str]]:
         """offboard check's (problems, notes) from the :attr:`params` values (None: not served)."""
         return [], []
