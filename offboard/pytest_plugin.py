@@ -6,6 +6,8 @@ flight stacks.
   ``px4_sitl.ulogs()`` PX4's flight logs (with SIH's ground truth).
 - ``px4_sitl_factory``: ``px4_sitl_factory(params={"SIH_MASS": 1.25})`` for parameters at boot or
   several vehicles in one test; each is stopped after the test.
+- ``ardupilot_sitl``: one ArduCopter SITL (GUID_OPTIONS = 8) shared by the session's tests (it
+  needs ~24 s before it arms), ready to arm; its tests leave it landed and disarmed.
 - ``sim_vehicle``: our simulator (``sim-bridge``, a separate process) on a free loopback port,
   running when the test starts. ``sim_vehicle.connection`` is the controller's connection
   string, ``sim_vehicle.vehicle_file`` the vehicle file both ends read, ``sim_vehicle.sync`` the
@@ -19,7 +21,8 @@ flight stacks.
 
 The plugin starts sim-bridge as ``python -m sim_bridge``; it never imports it.
 
-PX4 is found through ``OFFBOARD_PX4_SITL`` (see `offboard.sitl`); without it these tests skip with
+PX4 is found through ``OFFBOARD_PX4_SITL``, ArduCopter through ``OFFBOARD_ARDUPILOT_SITL`` (see
+`offboard.sitl`); without it these tests skip with
 one line saying so, except under ``CI`` (set by CI services and by ``.ci/run``), where a PX4 test
 that cannot run fails: CI must fly them.
 """
@@ -33,7 +36,7 @@ from typing import Any
 
 import pytest
 
-from .sitl import PX4, SitlInstance, SitlUnavailable, sitl_command
+from .sitl import ARDUPILOT, PX4, SitlInstance, SitlUnavailable, sitl_command
 
 
 def _require(layout) -> None:
@@ -68,6 +71,28 @@ def px4_sitl_factory():
 @pytest.fixture
 def px4_sitl(px4_sitl_factory) -> SitlInstance:
     return px4_sitl_factory()
+
+
+#: ArduCopter's parameters at boot for the shared vehicle: SET_ATTITUDE_TARGET thrust is thrust.
+ARDUPILOT_TEST_PARAMS = {"GUID_OPTIONS": 8}
+
+
+@pytest.fixture(scope="session")
+def ardupilot_sitl() -> SitlInstance:
+    """One ArduCopter SITL (``OFFBOARD_ARDUPILOT_SITL``, GUID_OPTIONS = 8) for the whole session
+    (an xdist worker's): it needs about 24 s before it will arm, so its tests share it, each
+    leaving it landed and disarmed (and its parameters as they found them). Its instance is
+    claimed by lock as the PX4 fixture's are; it is ready once its pre-arm checks pass and it
+    streams a local position."""
+    _require(ARDUPILOT)
+    inst = SitlInstance(ARDUPILOT, params=ARDUPILOT_TEST_PARAMS).start()
+    try:
+        inst.wait_ready()
+    except BaseException:
+        inst.stop()
+        raise
+    yield inst
+    inst.stop()
 
 
 # --- sim_vehicle: sim-bridge on a free port ------------------------------------------------------------

@@ -5,8 +5,9 @@ command with the same flags: ``-i INSTANCE -w WORKDIR -p NAME=VALUE``) in a fres
 waits until it is ready, says where the controller connects, and stops it by PID. Tests, the
 benchmarks and users' own scripts all start PX4 through here.
 
-Which command: the environment variable ``OFFBOARD_PX4_SITL`` (PX4). ``.ci/run`` sets it to the
-project's shared PX4 build; a user points it at their own (any script taking those flags).
+Which command: the environment variable ``OFFBOARD_PX4_SITL`` (PX4) or ``OFFBOARD_ARDUPILOT_SITL``
+(ArduCopter, a ``run-copter`` taking the same flags). ``.ci/run`` sets them to the project's
+shared builds; a user points them at their own (any script taking those flags).
 
 Instance numbers are claimed with a lock file (``/tmp/offboard-sitl-<stack>-<N>.lock``) held for
 the instance's life, so tests on several pytest-xdist workers each get their own ports.
@@ -34,15 +35,22 @@ class SitlUnavailable(RuntimeError):
 @dataclass(frozen=True)
 class StackLayout:
     """Where one flight stack's SITL puts instance ``i`` (ports as its own start scripts do)."""
-    name: str                    # "px4"
+    name: str                    # "px4", "ardupilot"
     env_var: str                 # the environment variable naming the start command
     api_port_base: int           # the vehicle sends its offboard/API link to 127.0.0.1:(base + i)
-    bound_port_bases: tuple[int, ...]   # ports the vehicle itself binds for instance i
-    ready_text: str              # printed once the vehicle can be armed
+    bound_port_bases: tuple[int, ...]   # UDP ports the vehicle itself binds for instance i
+    ready_text: str | None       # printed once the vehicle can be armed (None: asked over MAVLink)
     ready_timeout_s: float
+    tcp_port_bases_10: tuple[int, ...] = ()   # TCP ports it binds at base + 10 i (ArduPilot's -I)
 
     def api_port(self, instance: int) -> int:
         return self.api_port_base + instance
+
+    def ports_free(self, instance: int) -> bool:
+        """Nothing else holds the ports instance ``instance`` would use."""
+        udp = (self.api_port(instance),) + tuple(b + instance for b in self.bound_port_bases)
+        return all(_udp_port_free(p) for p in udp) and all(
+            _tcp_port_free(b + 10 * instance) for b in self.tcp_port_bases_10)
 
 
 # PX4's px4-rc.mavlink: offboard link 14580+i -> 14540+i, ground station 18570+i -> 14550, payload
@@ -51,6 +59,13 @@ class StackLayout:
 PX4 = StackLayout(name="px4", env_var="OFFBOARD_PX4_SITL", api_port_base=14540,
                   bound_port_bases=(14580, 18570, 14280, 13030, 19450), ready_text="Ready for takeoff!",
                   ready_timeout_s=60.0)
+
+# ArduPilot's run-copter: SERIAL0 sends to 127.0.0.1:14560+i (a UDP client); SERIAL1/2 listen on
+# TCP 5762+10i, 5763+10i. ArduCopter prints nothing when it can arm: readiness is its SYS_STATUS
+# pre-arm bit over MAVLink (its checks pass about 24 s after boot; LOCAL_POSITION_NED from ~19 s).
+ARDUPILOT = StackLayout(name="ardupilot", env_var="OFFBOARD_ARDUPILOT_SITL", api_port_base=14560,
+                        bound_port_bases=(), ready_text=None, ready_timeout_s=90.0,
+                        tcp_port_bases_10=(5762, 5763))
 
 #: Instances tests and scripts claim by default (0 is left to a developer's own manual run).
 TEST_INSTANCES = range(1, 10)
@@ -77,6 +92,46 @@ def _udp_port_free(port: int) -> bool:
     return True
 
 
+def _tcp_port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+    return True
+
+
+def mavlink_ready(connection: str, deadline: float, alive) -> bool:
+    """Whether the vehicle at ``connection`` says, before ``deadline`` (monotonic s) and while
+    ``alive()``, that its pre-arm checks pass (SYS_STATUS MAV_SYS_STATUS_PREARM_CHECK healthy) and
+    it streams LOCAL_POSITION_NED (both asked for with SET_MESSAGE_INTERVAL)."""
+    from pymavlink import mavutil
+    prearm = 0x10000000
+    m = mavutil.mavlink_connection(connection, source_system=255, source_component=190)
+    try:
+        asked = 0.0
+        healthy = position = False
+        while time.monotonic() < deadline and alive():
+            msg = m.recv_match(type=["HEARTBEAT", "SYS_STATUS", "LOCAL_POSITION_NED"], blocking=True, timeout=0.5)
+            if msg is None:
+                continue
+            if msg.get_type() == "HEARTBEAT" and time.monotonic() - asked > 2.0:
+                asked = time.monotonic()
+                for msg_id, hz in ((1, 2.0), (32, 5.0)):     # SYS_STATUS, LOCAL_POSITION_NED
+                    m.mav.command_long_send(msg.get_srcSystem(), msg.get_srcComponent(), 511, 0, msg_id,
+                                            1e6 / hz, 0, 0, 0, 0, 0)
+            elif msg.get_type() == "SYS_STATUS":
+                healthy = bool(msg.onboard_control_sensors_present & prearm
+                               and msg.onboard_control_sensors_health & prearm)
+            elif msg.get_type() == "LOCAL_POSITION_NED":
+                position = True
+            if healthy and position:
+                return True
+        return False
+    finally:
+        m.close()
+
+
 def _claim_instance(layout: StackLayout, candidates) -> tuple[int, object]:
     """A free instance number and its held lock file (released when the file is closed)."""
     for i in candidates:
@@ -86,8 +141,7 @@ def _claim_instance(layout: StackLayout, candidates) -> tuple[int, object]:
         except OSError:
             f.close()
             continue
-        ports = (layout.api_port(i),) + tuple(b + i for b in layout.bound_port_bases)
-        if all(_udp_port_free(p) for p in ports):
+        if layout.ports_free(i):
             return i, f
         f.close()                # someone outside our locks uses it (a developer's own PX4)
     raise RuntimeError(f"no free {layout.name} SITL instance in {candidates.start}..{candidates.stop - 1}")
@@ -163,6 +217,14 @@ class SitlInstance:
         """Block until the flight stack prints that it can arm; RuntimeError with its output's tail
         if it exits or takes longer than ``timeout_s`` (default: the layout's)."""
         deadline = time.monotonic() + (timeout_s if timeout_s is not None else self.layout.ready_timeout_s)
+        if self.layout.ready_text is None:
+            if mavlink_ready(self.connection, deadline, lambda: self.proc.poll() is None):
+                return
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"{self.layout.name} SITL exited {self.proc.returncode} before it was ready:\n"
+                                   + self.output()[-2000:])
+            raise RuntimeError(f"{self.layout.name} SITL not ready (pre-arm checks, local position) after "
+                               f"{timeout_s} s:\n" + self.output()[-2000:])
         while time.monotonic() < deadline:
             if self.layout.ready_text in self.output():
                 return
