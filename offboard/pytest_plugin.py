@@ -103,8 +103,9 @@ SIM_READY_TIMEOUT_S = 60.0      # a busy 2-core machine starts Python, numpy and
 
 def pytest_configure(config) -> None:
     config.addinivalue_line(
-        "markers", f"{SIM_MARKER}(vehicle=None, sim=None, flight=None, lockstep=False, speed=None, seed=0): "
-        "the sim_vehicle fixture's vehicle file, its [sim] table and [flight] keys, and the clock")
+        "markers", f"{SIM_MARKER}(vehicle=None, sim=None, flight=None, lockstep=False, speed=None, seed=0, "
+        "flight_stack='px4'): the sim_vehicle fixture's vehicle file, its [sim] table and [flight] keys, the "
+        "clock, and the flight stack it behaves as (sim-bridge --flight-stack)")
 
 
 @dataclass(frozen=True)
@@ -154,7 +155,7 @@ class SimVehicle:
     """A running sim-bridge for a test (see the module docstring)."""
 
     def __init__(self, vehicle_file: Path, workdir: Path, lockstep: bool = False, speed: float | None = None,
-                 seed: int = 0, step_ms: float | None = None):
+                 seed: int = 0, step_ms: float | None = None, flight_stack: str = "px4"):
         from .cli.demo import SimProcess, free_udp_port
         from .config import load_config
         self.vehicle_file = Path(vehicle_file)
@@ -168,6 +169,8 @@ class SimVehicle:
         self.log_dir = Path(workdir) / "sim-log"
         argv = [sys.executable, "-m", "sim_bridge", "--config", str(self.vehicle_file), "--json-status",
                 "--mavlink", f"udpout:127.0.0.1:{self.port}", "--seed", str(int(seed)), "--log", str(self.log_dir)]
+        if flight_stack != "px4":
+            argv += ["--flight-stack", flight_stack]
         if lockstep:
             argv += ["--lockstep", "--step-ms", f"{step_ms or 1000.0 / cfg.controller.rate_hz:g}"]
         elif speed:
@@ -230,11 +233,11 @@ def sim_vehicle_factory(tmp_path):
 
     def start(vehicle: str | Path | None = None, sim: dict | None = None, lockstep: bool = False,
               speed: float | None = None, seed: int = 0, step_ms: float | None = None,
-              flight: dict | None = None) -> SimVehicle:
+              flight: dict | None = None, flight_stack: str = "px4") -> SimVehicle:
         workdir = tmp_path / f"sim_vehicle{len(started)}"
         workdir.mkdir(parents=True, exist_ok=True)
         v = SimVehicle(_write_vehicle_file(vehicle, sim, flight, workdir), workdir, lockstep=lockstep, speed=speed,
-                       seed=seed, step_ms=step_ms)
+                       seed=seed, step_ms=step_ms, flight_stack=flight_stack)
         started.append(v)
         return v
 

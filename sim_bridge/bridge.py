@@ -65,8 +65,10 @@ class Status:
 class SimBridge:
     def __init__(self, cfg, sim: SimConfig, endpoints: list[Endpoint], clock: Clock, seed: int = 0,
                  sysid: int = 1, compid: int = 1, log_dir: str | Path | None = None,
-                 peer_sysid: int | None = None, peer_compid: int | None = None):
-        """Endpoints signed beforehand (trust.sign_endpoints) make the bridge require signatures."""
+                 peer_sysid: int | None = None, peer_compid: int | None = None,
+                 flight_stack: type[FlightStack] = FlightStack):
+        """Endpoints signed beforehand (trust.sign_endpoints) make the bridge require signatures.
+        ``flight_stack``: the stack it behaves as (PX4-like, or sim_bridge.ardupilot_stack's)."""
         self.cfg = cfg
         self.sim = sim
         self.endpoints = endpoints
@@ -77,7 +79,7 @@ class SimBridge:
         params = dict(sim.params)
         params.setdefault("SIM_EST_SETTLE_T", sim.estimator_settle_s)
         lim = cfg.controller
-        self.fs = FlightStack(cfg.vehicle, params, control_rate_hz=sim.control_rate_hz,
+        self.fs = flight_stack(cfg.vehicle, params, control_rate_hz=sim.control_rate_hz,
                               max_tilt_rad=math.radians(lim.max_tilt_deg),
                               max_rate_rad_s=math.radians(lim.max_rate_dps))
         self.home = tm.Home(sim.home_lat_deg, sim.home_lon_deg, sim.home_alt_m)
@@ -134,7 +136,7 @@ class SimBridge:
         return max(5, 100 - int(self.plant.t_s / 60.0))
 
     def _heartbeat(self):
-        return tm.M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, self.fs.base_mode(),
+        return tm.M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, self.fs.autopilot, self.fs.base_mode(),
                                               self.fs.custom_mode(), self.fs.system_status(), 3)
 
     def _estimator_ready(self) -> bool:
@@ -340,6 +342,7 @@ class SimBridge:
         now = self.plant.t_s
         fs = self.fs
         try:
+            fs.screen_setpoint(t, getattr(msg, "type_mask", 0))
             if t == "SET_ATTITUDE_TARGET":
                 sp = parse_attitude_target(msg.type_mask, msg.q, (msg.body_roll_rate, msg.body_pitch_rate,
                                                                   msg.body_yaw_rate), msg.thrust,
@@ -431,7 +434,7 @@ class SimBridge:
         n = len(names)
 
         def send(name: str) -> None:
-            ep.send(tm.param_value(name, self.fs.params[name], name in INT_PARAMS, n, names.index(name)))
+            ep.send(tm.param_value(name, self.fs.params[name], self.fs.bytewise(name), n, names.index(name)))
 
         if t == "PARAM_REQUEST_LIST":
             for name in names:
@@ -446,7 +449,7 @@ class SimBridge:
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
             if name not in self.fs.params:
                 return  # PX4 stays silent; the client times out
-            value = tm.decode_param(msg.param_value, msg.param_type) if name in INT_PARAMS else \
+            value = tm.decode_param(msg.param_value, msg.param_type) if self.fs.bytewise(name) else \
                 float(msg.param_value)
             if not self.fs.set_param(name, value):
                 self.bad.add("bad_setpoint")

@@ -131,22 +131,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print one JSON object per second (t_sim_s, mode, armed, position_ned_m, ...)")
     p.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="exit after S wall-clock seconds")
+    p.add_argument("--flight-stack", choices=("px4", "ardupilot"), default="px4",
+                   help="behave like PX4 (default) or like ArduCopter in GUIDED_NOGPS (HEARTBEAT autopilot 3, "
+                        "Copter mode numbers, its SET_ATTITUDE_TARGET rules, GUID_OPTIONS, GUID_TIMEOUT)")
     return p
 
 
 class _BootHeartbeat(threading.Thread):
     """Sends the boot HEARTBEAT once a second until the simulator proper takes over."""
 
-    def __init__(self, endpoints):
+    def __init__(self, endpoints, ardupilot: bool = False):
         super().__init__(daemon=True, name="boot-heartbeat")
         self.endpoints = endpoints
+        self.ardupilot = ardupilot          # as ArduCopter boots: autopilot 3, STABILIZE
         self.done = threading.Event()
 
     def run(self) -> None:
         from .mavlink_endpoints import BOOT_BASE_MODE, BOOT_CUSTOM_MODE, heartbeat_msg
 
         while not self.done.is_set():
-            msg = heartbeat_msg(BOOT_BASE_MODE, BOOT_CUSTOM_MODE, 0)
+            msg = heartbeat_msg(1, 0, 0, 3) if self.ardupilot else heartbeat_msg(BOOT_BASE_MODE, BOOT_CUSTOM_MODE, 0)
             for ep in self.endpoints:
                 ep.send(msg)
             self.done.wait(1.0)
@@ -214,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         sign_endpoints(endpoints, key)
         signing_note = f"signing key {key_fingerprint(key)}"
         del key
-    boot = _BootHeartbeat(endpoints)
+    boot = _BootHeartbeat(endpoints, ardupilot=args.flight_stack == "ardupilot")
     boot.start()
 
     from .bridge import SimBridge
@@ -222,8 +226,11 @@ def main(argv: list[str] | None = None) -> int:
 
     clock = Clock(speed=args.speed or 1.0, lockstep=args.lockstep,
                   step_s=(args.step_ms or 4.0) / 1000.0)
+    from .ardupilot_stack import ArduCopterStack
+    from .flight_stack import FlightStack
     bridge = SimBridge(cfg, sim, endpoints, clock, seed=args.seed, sysid=args.sysid, compid=args.compid,
-                       log_dir=args.log, peer_sysid=args.peer_sysid, peer_compid=args.peer_compid)
+                       log_dir=args.log, peer_sysid=args.peer_sysid, peer_compid=args.peer_compid,
+                       flight_stack=ArduCopterStack if args.flight_stack == "ardupilot" else FlightStack)
     boot.done.set()
     boot.join()
     stop["bridge"] = bridge

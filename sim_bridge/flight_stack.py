@@ -378,6 +378,8 @@ class Outputs:
 class FlightStack:
     """Modes, arming and failsafes on sim time; drives the plant's rotor commands."""
 
+    autopilot = 12           # HEARTBEAT autopilot: MAV_AUTOPILOT_PX4 (sim_bridge.ardupilot_stack: 3)
+
     def __init__(self, vehicle, params: dict[str, float] | None = None, control_rate_hz: float = DEFAULT_CONTROL_RATE_HZ,
                  max_tilt_rad: float = DEFAULT_MAX_TILT_RAD, max_rate_rad_s: float = DEFAULT_MAX_RATE_RAD_S):
         self.vehicle = vehicle
@@ -433,6 +435,10 @@ class FlightStack:
     def custom_mode(self) -> int:
         main, sub = MODES[self.mode]
         return (main << 16) | (sub << 24)
+
+    def bytewise(self, name: str) -> bool:
+        """Whether parameter ``name`` travels bytewise in PARAM_VALUE's float (PX4's integers)."""
+        return name in INT_PARAMS
 
     def system_status(self) -> int:
         if not self.estimator_ready:
@@ -561,6 +567,9 @@ class FlightStack:
         return True
 
     # --- setpoints --------------------------------------------------------------------------
+    def screen_setpoint(self, message: str, type_mask: int) -> None:
+        """Raise SetpointError for a setpoint message this stack does not take (PX4: all three)."""
+
     def accept_setpoint(self, sp: OffboardSetpoint) -> None:
         self.offboard_sp = sp
         self.last_sp_t = sp.t_s

@@ -284,9 +284,9 @@ def open_endpoints(urls, sysid: int, compid: int) -> list[Endpoint]:
     return out
 
 
-def heartbeat_msg(base_mode: int, custom_mode: int, system_status: int):
+def heartbeat_msg(base_mode: int, custom_mode: int, system_status: int, autopilot: int = mavlink.MAV_AUTOPILOT_PX4):
     return mavlink.MAVLink_heartbeat_message(
-        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base_mode, custom_mode, system_status, 3)
+        mavlink.MAV_TYPE_QUADROTOR, autopilot, base_mode, custom_mode, system_status, 3)
 
 
 # PX4 custom mode of AUTO.LOITER, the mode it boots in.

@@ -115,13 +115,28 @@ def test_check_describes_arducopter(ardupilot_sitl, capsys):
     assert any("GUID_TIMEOUT" in n for n in r["notes"])
 
 
-def test_rates_figure8_landed_and_disarmed_by_arducopter(ardupilot_sitl, tmp_path):
-    p, result, log_dir = run(tmp_path, ardupilot_sitl, "--mode", "rates")
+@pytest.fixture(params=["arducopter-sitl", "sim-bridge"])
+def copter(request, sim_vehicle_factory):
+    """The real ArduCopter SITL, or sim-bridge behaving as ArduCopter (--flight-stack ardupilot,
+    GUID_OPTIONS 8): the same test flies on both."""
+    if request.param == "sim-bridge":
+        return sim_vehicle_factory(vehicle=ROOT / "configs" / "ardupilot_quad.toml",
+                                   sim={"params": {"GUID_OPTIONS": 8}}, flight_stack="ardupilot")
+    return request.getfixturevalue("ardupilot_sitl")
+
+
+def test_rates_figure8_landed_and_disarmed_by_arducopter(copter, tmp_path):
+    """On both: GUIDED_NOGPS on the ground, armed in it, the figure-8 on rates, the last metre
+    handed to LAND, which lands and disarms by itself; parameters cast, not bytewise."""
+    p, result, log_dir = run(tmp_path, copter, "--mode", "rates")
     assert p.returncode == 0, p.stderr[-3000:]
     check_landed_by_ardupilot(result, log_dir)
     assert result["track_rms_position_error_m"] < 0.15
+    assert result["vehicle"]["autopilot"] == 3
     modes = [c for c in commands_sent(log_dir) if c.command == 176]
     assert [int(c.param2) for c in modes] == [GUIDED_NOGPS.number, LAND.number]   # GUIDED_NOGPS first, then LAND
+    names = [p["phase"] for p in result["phases"]]
+    assert names.index("offboard") < names.index("arm") < names.index("takeoff")
 
 
 def test_attitude_waypoints_landed_and_disarmed_by_arducopter(ardupilot_sitl, tmp_path):
