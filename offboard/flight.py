@@ -468,6 +468,8 @@ class Flight:
                   + ("; angle boost cancelled" if pre.cancel_angle_boost else ""))
         for note in pre.notes:
             self._event("note", note)
+        for warning in pre.warnings:
+            self._say("warning", warning)
 
     # --- the loop ----------------------------------------------------------------------------------
 

@@ -75,7 +75,7 @@ def sitl_command(layout: StackLayout = PX4) -> list[str]:
     """The start command from ``layout.env_var``; raises `SitlUnavailable` naming the variable."""
     raw = os.environ.get(layout.env_var, "").strip()
     if not raw:
-        raise SitlUnavailable(f"{layout.env_var} is not set (a command taking -i/-w/-p, e.g. PX4's run-sih)")
+        raise SitlUnavailable(f"{layout.env_var} is not set (a command taking -i/-w/-p: PX4's run-sih, ArduPilot's run-copter)")
     argv = shlex.split(raw)
     exe = Path(argv[0])
     if not (exe.exists() or any((Path(d) / argv[0]).exists() for d in os.environ.get("PATH", "").split(os.pathsep))):

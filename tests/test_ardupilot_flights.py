@@ -147,11 +147,13 @@ def test_attitude_waypoints_landed_and_disarmed_by_arducopter(ardupilot_sitl, tm
 
 
 def test_a_killed_controller_leaves_arducopter_to_its_guid_timeout(ardupilot_sitl, tmp_path):
-    """SIGKILL mid-flight: no setpoint leaves any more; after GUID_TIMEOUT (3 s) GUIDED_NOGPS
-    levels and holds its height, still armed, still in GUIDED_NOGPS. Then it is landed by hand."""
+    """SIGKILL mid-flight (attitude mode): no setpoint leaves any more; ArduCopter flies the last
+    attitude for GUID_TIMEOUT (3 s), then levels and holds its height, still armed, still in
+    GUIDED_NOGPS. Then it is landed by hand. (In rates mode it keeps turning at the last rates for
+    those 3 s: offboard warns about a GUID_TIMEOUT above 0.5 s for rates.)"""
     log_dir = tmp_path / "killed"
     proc = subprocess.Popen(OFFBOARD_CMD + ["run", "--config", str(copter_config(tmp_path)), "--connect",
-                                            ardupilot_sitl.connection, "--mode", "rates", "--trajectory", "hover",
+                                            ardupilot_sitl.connection, "--mode", "attitude", "--trajectory", "hover",
                                             "--log-dir", str(log_dir)],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     events = log_dir / "events.csv"

@@ -56,6 +56,9 @@ def test_guid_options_decide_whether_thrust_is_thrust():
     assert ARDUCOPTER.preflight_fixes(dict(ok, GUID_OPTIONS=1.0)) == {"GUID_OPTIONS": 9.0}
     assert ARDUCOPTER.preflight_fixes(ok) == {}
     assert ARDUCOPTER.preflight(dict(ok, MOT_THST_HOVER=0.0), "rates").hover_thrust is None
+    assert "GUID_TIMEOUT is 3 s" in ARDUCOPTER.preflight(ok, "rates").warnings[0]       # rates keep turning
+    assert ARDUCOPTER.preflight(ok, "attitude").warnings == ()
+    assert ARDUCOPTER.preflight(dict(ok, GUID_TIMEOUT=0.5), "rates").warnings == ()
     problems, notes = ARDUCOPTER.readiness(dict(ok, GUID_OPTIONS=0.0))
     assert problems and "GUID_OPTIONS is 0" in problems[0] and any("GUID_TIMEOUT" in n for n in notes)
 

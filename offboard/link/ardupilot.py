@@ -14,7 +14,9 @@ What this is built on (ArduCopter 4.7.0-dev SITL, observed; ../shared/ardupilot-
 - ``thrust`` is a climb rate unless GUID_OPTIONS bit 3 (8) is set; with it, normalised collective
   thrust, linear in force through MOT_THST_EXPO, hovering at MOT_THST_HOVER, divided by cos(tilt)
   (angle boost, ATC_ANGLE_BOOST) before the motors.
-- No SET_ATTITUDE_TARGET for GUID_TIMEOUT s: it levels and holds its climb rate at 0.
+- No SET_ATTITUDE_TARGET for GUID_TIMEOUT s: it levels and holds its climb rate at 0. Until then
+  it flies the last setpoint: in rates mode it keeps turning at the last body rates (a killed
+  controller at 20 deg/s of roll: 58 deg of tilt and 1.2 m lost in the default 3 s, measured).
 - LAND descends, detects the ground and disarms by itself.
 """
 from __future__ import annotations
@@ -37,6 +39,9 @@ GUID_OPTIONS_THRUST = 8
 # ACK results of an arm command while its pre-arm checks do not pass yet (they pass ~24 s after boot).
 ACK_TEMPORARILY_REJECTED, ACK_FAILED = 1, 4
 HOVER_THRUST_BOUNDS = (0.05, 0.95)
+# In --mode rates a dead controller's last body rates keep turning the vehicle for GUID_TIMEOUT:
+# longer than this (s) is warned about before arming.
+RATES_GUID_TIMEOUT_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -119,10 +124,16 @@ class ArduCopterStack(FlightStack):
             hover = None
         boost = values.get("ATC_ANGLE_BOOST")
         timeout = values.get("GUID_TIMEOUT")
+        warnings = []
         if timeout is not None:
             notes.append(f"setpoint loss: after {timeout:g} s (GUID_TIMEOUT) ArduCopter levels and holds its climb rate at 0")
+            if mode == "rates" and timeout > RATES_GUID_TIMEOUT_S:
+                warnings.append(f"GUID_TIMEOUT is {timeout:g} s: should this controller die, ArduCopter keeps turning at "
+                                f"its last body rates that long before it levels (3 s at 20 deg/s of roll: 58 deg, "
+                                f"1.2 m lost from 2 m, measured on SITL); set GUID_TIMEOUT {RATES_GUID_TIMEOUT_S:g} "
+                                "or fly --mode attitude")
         return Preflight(refusal=refusal, hover_thrust=hover, cancel_angle_boost=boost is None or boost != 0,
-                         notes=tuple(notes))
+                         notes=tuple(notes), warnings=tuple(warnings))
 
     def preflight_fixes(self, values: dict[str, float | None]) -> dict[str, float]:
         g = values.get("GUID_OPTIONS")
