@@ -2,7 +2,7 @@
 --flight-stack ardupilot``), on the same plant, estimator and inner loops as the PX4-like one.
 
 What differs from :class:`~sim_bridge.flight_stack.FlightStack`, as the real ArduCopter SITL was
-seen to do (../shared/ardupilot-sitl/README.md; offboard.link.ardupilot is the controller's side):
+seen to do (the README beside its run-copter; offboard.link.ardupilot is the controller's side):
 
 - HEARTBEAT autopilot 3; custom_mode is the Copter mode number (STABILIZE 0, LOITER 5, RTL 6,
   LAND 9, GUIDED_NOGPS 20); DO_SET_MODE param2 is that number. Internally the PX4-like modes run:

@@ -1,7 +1,9 @@
 """offboard against the real ArduPilot flight stack (ArduCopter SITL with its built-in "+" quad),
 in GUIDED_NOGPS, through the ardupilot_sitl fixture: one vehicle shared by the tests of this file
 (it needs ~24 s before it arms), each leaving it landed and disarmed, its parameters as found.
-Real time, so few and short flights (a 6 s figure-8)."""
+Real time, so few and short flights (a 10 s figure-8, about 7 deg of tilt: the 6 s one of the
+PX4 tests asks 23 deg, and a state stream stalled 0.1-0.3 s by a loaded machine tipped a rates
+flight past the 40 deg envelope)."""
 from __future__ import annotations
 
 import json
@@ -23,12 +25,12 @@ from waiting import until
 
 ROOT = Path(__file__).resolve().parents[1]
 OFFBOARD_CMD = [sys.executable, "-m", "offboard"]
-SHORT_FIGURE8 = "{ period_s = 6.0, length_m = 3.0, width_m = 1.5, ramp_s = 1.0 }"
+SHORT_FIGURE8 = "{ period_s = 10.0, length_m = 3.0, width_m = 1.5, ramp_s = 2.0 }"   # ~7 deg of tilt
 pytestmark = pytest.mark.timeout(300)     # the first test waits for the vehicle's boot too
 
 
 def copter_config(tmp_path: Path) -> Path:
-    """configs/ardupilot_quad.toml with a 6 s figure-8, 0.5 s settles and a 0.5 s state age bound
+    """configs/ardupilot_quad.toml with a 10 s figure-8, 0.5 s settles and a 0.5 s state age bound
     (the vehicle and the loop share two cores with the rest of the suite)."""
     text = (ROOT / "configs" / "ardupilot_quad.toml").read_text()
     text = re.sub(r"^figure8 = .*$", f"figure8 = {SHORT_FIGURE8}", text, flags=re.M)

@@ -1,7 +1,7 @@
 """ArduPilot's ArduCopter as a flight stack (offboard.link.stack): its mode numbers, the
 GUIDED_NOGPS handshake, what it takes, its landing and failsafes, and its parameters.
 
-What this is built on (ArduCopter 4.7.0-dev SITL, observed; ../shared/ardupilot-sitl/README.md):
+What this is built on (ArduCopter 4.7.0-dev SITL, observed, as the README beside its run-copter records):
 
 - HEARTBEAT autopilot 3 (ARDUPILOTMEGA); custom_mode is the Copter mode number; DO_SET_MODE with
   param1 = 1 (custom mode enabled), param2 = the number. Reasons come as STATUSTEXT.
