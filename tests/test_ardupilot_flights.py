@@ -82,20 +82,30 @@ def set_param(sitl, name: str, value: float) -> float | None:
         tr.close()
 
 
-def test_thrust_torque_is_refused_before_arming(ardupilot_sitl, tmp_path):
-    p, result, log_dir = run(tmp_path, ardupilot_sitl, "--mode", "thrust-torque")
+@pytest.fixture(params=["arducopter-sitl", "sim-bridge"])
+def copter(request, sim_vehicle_factory):
+    """The real ArduCopter SITL, or sim-bridge behaving as ArduCopter (--flight-stack ardupilot,
+    GUID_OPTIONS 8): the same test flies on both."""
+    if request.param == "sim-bridge":
+        return sim_vehicle_factory(vehicle=ROOT / "configs" / "ardupilot_quad.toml",
+                                   sim={"params": {"GUID_OPTIONS": 8}}, flight_stack="ardupilot")
+    return request.getfixturevalue("ardupilot_sitl")
+
+
+def test_thrust_torque_is_refused_before_arming(copter, tmp_path):
+    p, result, log_dir = run(tmp_path, copter, "--mode", "thrust-torque")
     assert p.returncode == 4 and result["reason"] == "REFUSED"
     assert "refused before arming" in result["detail"] and "ArduCopter" in result["detail"]
     assert "use --mode rates" in result["detail"]
     assert not [c for c in commands_sent(log_dir) if c.command in (176, 400)]     # no mode change, no arming
 
 
-def test_guid_options_without_bit_3_is_refused_saying_how_to_set_it(ardupilot_sitl, tmp_path):
-    assert set_param(ardupilot_sitl, "GUID_OPTIONS", 0) == 0.0
+def test_guid_options_without_bit_3_is_refused_saying_how_to_set_it(copter, tmp_path):
+    assert set_param(copter, "GUID_OPTIONS", 0) == 0.0
     try:
-        p, result, log_dir = run(tmp_path, ardupilot_sitl, "--mode", "rates")
+        p, result, log_dir = run(tmp_path, copter, "--mode", "rates")
     finally:
-        assert set_param(ardupilot_sitl, "GUID_OPTIONS", 8) == 8.0
+        assert set_param(copter, "GUID_OPTIONS", 8) == 8.0
     assert p.returncode == 4
     line = result["detail"]
     assert "GUID_OPTIONS is 0" in line and "climb rate" in line and "GUID_OPTIONS = 8" in line
@@ -115,16 +125,6 @@ def test_check_describes_arducopter(ardupilot_sitl, capsys):
     assert 0.1 < r["params"]["MOT_THST_HOVER"] < 0.9
     assert not [p for p in r["problems"] if "GUID_OPTIONS" in p or "output modes" in p], r["problems"]
     assert any("GUID_TIMEOUT" in n for n in r["notes"])
-
-
-@pytest.fixture(params=["arducopter-sitl", "sim-bridge"])
-def copter(request, sim_vehicle_factory):
-    """The real ArduCopter SITL, or sim-bridge behaving as ArduCopter (--flight-stack ardupilot,
-    GUID_OPTIONS 8): the same test flies on both."""
-    if request.param == "sim-bridge":
-        return sim_vehicle_factory(vehicle=ROOT / "configs" / "ardupilot_quad.toml",
-                                   sim={"params": {"GUID_OPTIONS": 8}}, flight_stack="ardupilot")
-    return request.getfixturevalue("ardupilot_sitl")
 
 
 def test_rates_figure8_landed_and_disarmed_by_arducopter(copter, tmp_path):
@@ -148,14 +148,14 @@ def test_attitude_waypoints_landed_and_disarmed_by_arducopter(ardupilot_sitl, tm
     assert result["track_rms_position_error_m"] < 0.15
 
 
-def test_a_killed_controller_leaves_arducopter_to_its_guid_timeout(ardupilot_sitl, tmp_path):
+def test_a_killed_controller_leaves_arducopter_to_its_guid_timeout(copter, tmp_path):
     """SIGKILL mid-flight (attitude mode): no setpoint leaves any more; ArduCopter flies the last
     attitude for GUID_TIMEOUT (3 s), then levels and holds its height, still armed, still in
     GUIDED_NOGPS. Then it is landed by hand. (In rates mode it keeps turning at the last rates for
     those 3 s: offboard warns about a GUID_TIMEOUT above 0.5 s for rates.)"""
     log_dir = tmp_path / "killed"
     proc = subprocess.Popen(OFFBOARD_CMD + ["run", "--config", str(copter_config(tmp_path)), "--connect",
-                                            ardupilot_sitl.connection, "--mode", "attitude", "--trajectory", "hover",
+                                            copter.connection, "--mode", "attitude", "--trajectory", "hover",
                                             "--log-dir", str(log_dir)],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     events = log_dir / "events.csv"
@@ -165,7 +165,7 @@ def test_a_killed_controller_leaves_arducopter_to_its_guid_timeout(ardupilot_sit
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
         t_kill = time.monotonic()
-        m = mavutil.mavlink_connection(ardupilot_sitl.connection, source_system=255, source_component=190)
+        m = mavutil.mavlink_connection(copter.connection, source_system=255, source_component=190)
         seen = []          # (s after the kill, mode, armed, tilt deg, up m, climb m/s)
         att, mode, armed = None, None, None
         try:
@@ -189,7 +189,7 @@ def test_a_killed_controller_leaves_arducopter_to_its_guid_timeout(ardupilot_sit
                   f"m/s, height {min(s[4] for s in after):.2f} m")
         finally:
             # Land it by hand (DO_SET_MODE LAND), and wait until ArduCopter has disarmed it.
-            tgt = (ardupilot_sitl.system_id, 1)
+            tgt = (getattr(copter, "system_id", 1), 1)     # sim-bridge: sysid 1
 
             def landed() -> bool:
                 m.mav.command_long_send(*tgt, 176, 0, 1, LAND.number, 0, 0, 0, 0, 0)
