@@ -10,15 +10,15 @@ Sequence (each step checks the COMMAND_ACK *and* what the next HEARTBEAT says):
 5. ``takeoff``: a smooth climb to the first reference, then ``settle_s`` there;
 6. ``track``: the trajectory, its time on the vehicle's clock (time_boot_ms), so lockstep and
    ``--speed N`` simulation fly the same path;
-(ArduCopter, :mod:`offboard.link.ardupilot`: its parameters read first, GUID_OPTIONS checked,
-the hover thrust taken from MOT_THST_HOVER; then 4 before 3, GUIDED_NOGPS on the ground then
-arming in it, and its LAND mode lands and disarms it: the vehicle's flight stack,
-:mod:`offboard.link.stack`, decides the modes and the order.)
-
 7. ``land``: a smooth descent, the last metre handed to the vehicle's AUTO.LAND when it has a
    land detector (else into the ground under our control); ``touchdown`` when its land detector
    says so (idle thrust, no attitude commands); ``disarm``, asked, never forced unless
    ``force_disarm`` (``--force-disarm``).
+
+The vehicle's flight stack (:mod:`offboard.link.stack`, from its HEARTBEAT) names the modes
+and the order. ArduCopter (:mod:`offboard.link.ardupilot`): its parameters read first (GUID_OPTIONS
+checked, the hover thrust taken from MOT_THST_HOVER); then 4 before 3, GUIDED_NOGPS on the ground,
+then arming in it; its LAND mode lands and disarms it.
 
 Before the prestream the vehicle's AUTOPILOT_VERSION decides whether it takes the output mode
 (refused before arming if not), and its event metadata is fetched so its EVENTs reach the console

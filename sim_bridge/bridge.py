@@ -14,7 +14,7 @@ from pathlib import Path
 
 from . import telemetry as tm
 from .clock import Clock
-from .flight_stack import (ACCEPTED, DENIED, FORCE_MAGIC, INT_PARAMS, SEV_WARNING, TEMPORARILY_REJECTED,
+from .flight_stack import (ACCEPTED, DENIED, FORCE_MAGIC, SEV_WARNING, TEMPORARILY_REJECTED,
                            UNSUPPORTED, FlightStack, SetpointError, parse_actuator_target,
                            parse_attitude_target, parse_position_target)
 from .mavlink_endpoints import (LOCKSTEP_STATE, WALL_STREAMS, BadInputCounters, Endpoint, mavlink as M)
