@@ -66,7 +66,7 @@ class Rig:
         s = self.setup
         return Flight(self.link, s.controller, s.fc, s.trajectory, s.rate_hz, sync_state=self.sync_state,
                       log=self.log, trajectory_options=s.fc.options_for(s.trajectory), echo=self.echo,
-                      connected=connected, force_disarm=s.force_disarm, t0_s=self.t0_s)
+                      connected=connected, force_disarm=s.force_disarm, fix_params=s.fix_params, t0_s=self.t0_s)
 
     def close(self, result=None) -> None:
         """``result`` (a FlightResult, or None when the flight did not end with one) gets the link's
