@@ -98,6 +98,11 @@ def key(kind: str, default: Any = dataclasses.MISSING, *checks: Check, toml: str
     return dataclasses.field(metadata={KEY_METADATA: spec}, **extra)
 
 
+def keys_of(cls: type) -> list[tuple[dataclasses.Field, Key]]:
+    """The (dataclass field, :class:`Key`) pairs of ``cls``'s TOML keys, in field order."""
+    return _keys(cls)
+
+
 def _keys(cls: type) -> list[tuple[dataclasses.Field, Key]]:
     return [(f, f.metadata[KEY_METADATA]) for f in dataclasses.fields(cls) if KEY_METADATA in f.metadata]
 
@@ -141,12 +146,24 @@ def parse_table(cls: type, path: str | Path, prefix: str, table: Any,
     return values
 
 
+def _bounded(check: Check, lo: float, hi: float, open_lo: bool = False) -> Check:
+    """``check`` with the interval it admits kept on it (``bounds``: (lo, hi, lo excluded)), so
+    that what reads the schema (offboard.params: ranges for a ground station) takes the limits
+    from the check itself instead of a second copy."""
+    check.bounds = (lo, hi, open_lo)
+    return check
+
+
 def positive(v: Any) -> str | None:
     return None if v > 0 else f"must be > 0, got {v}"
 
 
 def non_negative(v: Any) -> str | None:
     return None if v >= 0 else f"must be >= 0, got {v}"
+
+
+_bounded(positive, 0.0, math.inf, open_lo=True)
+_bounded(non_negative, 0.0, math.inf)
 
 
 def one_of(*choices: str) -> Check:
@@ -164,7 +181,20 @@ def in_range(lo: float, hi: float) -> Check:
     def check(v: Any) -> str | None:
         return None if lo <= v <= hi else f"must be in [{lo}, {hi}], got {v}"
 
-    return check
+    return _bounded(check, lo, hi)
+
+
+def bounds(checks: tuple[Check, ...]) -> tuple[float, float, bool]:
+    """The interval a value passing all ``checks`` lies in: (lo, hi, lo excluded); unbounded
+    sides are -inf / inf."""
+    lo, hi, open_lo = -math.inf, math.inf, False
+    for c in checks:
+        b = getattr(c, "bounds", None)
+        if b is not None:
+            if b[0] > lo or (b[0] == lo and b[2]):
+                lo, open_lo = b[0], b[2]
+            hi = min(hi, b[1])
+    return lo, hi, open_lo
 
 
 def _is_number(v: Any) -> bool:
@@ -265,8 +295,13 @@ def _as_given(path: Path, full: str, value: Any) -> Any:
 
 
 def number_map(names: tuple[str, ...], check: Check = positive) -> Parse:
-    """A key holding a table of ``name = number`` with names from ``names`` (absent: empty)."""
-    return lambda path, full, value: check_number_map(path, full, value, names, check)
+    """A key holding a table of ``name = number`` with names from ``names`` (absent: empty); the
+    parser keeps ``names`` and ``check`` for what reads the schema (offboard.params)."""
+    def parse(path, full, value):
+        return check_number_map(path, full, value, names, check)
+
+    parse.names, parse.check = names, check
+    return parse
 
 
 @dataclass(frozen=True)
@@ -398,11 +433,17 @@ def parse_vehicle(path: Path, table: Any) -> VehicleParams:
     return params
 
 
-def parse_controller(path: Path, table: Any) -> ControllerConfig:
-    c = parse_table(ControllerConfig, path, "controller", table or {})
+def check_controller(path: Path, c: Mapping[str, Any]) -> None:
+    """The checks across [controller] keys (``c``: attribute -> value), ConfigError on failure;
+    also run on a value set in flight (offboard.params)."""
     if c["min_thrust_frac"] >= c["max_thrust_frac"]:
         raise ConfigError(path, "controller.limits.min_thrust_frac",
                           f"must be below max_thrust_frac ({c['max_thrust_frac']})")
+
+
+def parse_controller(path: Path, table: Any) -> ControllerConfig:
+    c = parse_table(ControllerConfig, path, "controller", table or {})
+    check_controller(path, c)
     return ControllerConfig(**c)
 
 

@@ -571,3 +571,93 @@ def modal_sum(m: ModalResponse) -> np.ndarray:
     """The modal form evaluated on m.t_s (real part; imaginary parts cancel in conjugate pairs)."""
     terms = m.eigenvectors[:, :, None] * (m.coefficients[:, None] * np.exp(np.outer(m.eigenvalues, m.t_s)))[None]
     return terms.sum(axis=1).real
+
+
+# --- the checks a design must pass to be flown in place of another (offboard.params_tuner) -------
+
+# Least phase margin (deg) at each input, the loop broken there with the others closed, after the
+# phase a delay of DELAY_PERIODS loop periods takes at the crossover: the sample-and-hold (half a
+# period) and the state's age at the step (about half a period). LQR guarantees 60 deg in
+# continuous time; 30 deg left is the usual floor for a flown loop.
+MIN_PHASE_MARGIN_DEG = 30.0
+DELAY_PERIODS = 1.0
+
+
+@dataclass(frozen=True)
+class InputMargin:
+    """The loop broken at one input (others closed): gain margin (ratio, inf when the phase never
+    crosses -180 deg), phase margin (deg) with and without the loop's delay, crossover (rad/s)."""
+
+    input: str
+    gain_margin: float
+    phase_margin_deg: float
+    phase_margin_delayed_deg: float
+    crossover_rad_s: float
+
+
+def input_margins(d: Design) -> tuple[InputMargin, ...]:
+    """Loop-at-a-time margins of ``d`` at each input, on the continuous model (a discrete design:
+    its continuous equivalent is not kept, so the margins are of the same K on the continuous
+    model, which is what it approximates at the loop rate)."""
+    A, B = _continuous_model(d)
+    K = np.asarray(d.K, dtype=float)
+    delay_s = DELAY_PERIODS / d.rate_hz
+    out = []
+    for j, name in enumerate(d.input_order):
+        if not np.any(K[j]):
+            continue
+        others = [i for i in range(B.shape[1]) if i != j]
+        A_j = A - B[:, others] @ K[others, :]
+        loop = control.ss(A_j, B[:, j:j + 1], K[j:j + 1, :], 0.0)
+        gm, pm, _, _, wp, _ = control.stability_margins(loop)
+        gm = math.inf if gm is None or not math.isfinite(gm) else float(gm)
+        pm = math.inf if pm is None or not math.isfinite(pm) else float(pm)
+        wp = 0.0 if wp is None or not math.isfinite(wp) else float(wp)
+        out.append(InputMargin(name, gm, pm, pm - math.degrees(wp * delay_s), wp))
+    return tuple(out)
+
+
+def _continuous_model(d: Design) -> tuple[np.ndarray, np.ndarray]:
+    if not d.discrete:
+        return d.A, d.B
+    # ZOH inverse: A = logm(Ad) / dt, B from the integral of e^{A t}; done through the
+    # augmented-matrix logarithm, which holds for the small dt of a loop rate.
+    from scipy.linalg import logm
+    n, m = d.B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = d.A, d.B
+    M[n:, n:] = np.eye(m)
+    L = np.real(logm(M)) / d.dt_s
+    return L[:n, :n], L[:n, n:]
+
+
+def closed_loop_problems(d: Design) -> list[str]:
+    """Why ``d`` must not be flown (empty: it may): not controllable, a closed-loop pole that does
+    not decay (continuous, and sampled at the loop rate with a zero-order hold), a loop too fast
+    for the loop rate, a phase margin below :data:`MIN_PHASE_MARGIN_DEG` once the loop's delay
+    is taken."""
+    out = []
+    if not d.controllability.controllable:
+        out.append(d.controllability.describe())
+    A, B = _continuous_model(d)
+    K = np.asarray(d.K, dtype=float)
+    poles = np.linalg.eigvals(A - B @ K)
+    if np.any(poles.real >= 0):
+        worst = poles[np.argmax(poles.real)]
+        out.append(f"unstable: closed-loop pole {worst.real:.3g}{worst.imag:+.3g}j rad/s")
+    dt = 1.0 / d.rate_hz
+    if d.discrete:
+        Ad, Bd = d.A, d.B
+    else:
+        sysd = control.c2d(control.ss(A, B, np.eye(len(A)), 0), dt, method="zoh")
+        Ad, Bd = np.asarray(sysd.A), np.asarray(sysd.B)
+    rho = float(np.max(np.abs(np.linalg.eigvals(Ad - Bd @ K))))
+    if rho >= 1.0:
+        out.append(f"unstable at {d.rate_hz:g} Hz: sampled closed loop has |z| = {rho:.3f} >= 1")
+    out += [w for w in d.warnings if "too fast" in w]
+    if not out:
+        for m in input_margins(d):
+            if m.phase_margin_delayed_deg < MIN_PHASE_MARGIN_DEG:
+                out.append(f"phase margin at {m.input} {m.phase_margin_delayed_deg:.0f} deg with the "
+                           f"loop delay (< {MIN_PHASE_MARGIN_DEG:g})")
+    return out
