@@ -29,6 +29,8 @@ computed, so the caller can stop commanding and fail safe; ``step`` never return
 from __future__ import annotations
 
 import math
+import threading
+import time
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -63,6 +65,13 @@ AIRBORNE_HEIGHT_M = 0.5
 LIFTOFF_HEIGHT_M = 0.1
 # Relative difference at which a limited command counts as saturated.
 SAT_TOL = 1e-9
+# A gain swap in flight (Controller.stage): what the new integrators cannot take of the command's
+# difference between the old and the new law fades out over this long (s), so u has no step.
+SWAP_BLEND_S = 0.5
+# What a design and the limits decide in a Controller (copied from a staged one at a swap); the
+# rest (vehicle, mode, mixer, estimate conditioner, hover thrust, integrators) is the flight's.
+GAIN_ATTRS = ("design", "ccfg", "K", "u_trim", "max_tilt_rad", "max_rate_rad_s", "max_position_error_m",
+              "max_integral", "_integral_bounds")
 
 
 class ControllerError(RuntimeError):
@@ -126,6 +135,21 @@ class _LastStep(NamedTuple):
     error_clamped: bool
     integrating: bool
     integral: tuple[float, float, float, float]
+
+
+class StagedGains:
+    """A new design and limits waiting for the loop's next step (:meth:`Controller.stage`);
+    ``applied`` is set once the step took them, ``applied_s`` (time.monotonic) says when,
+    ``step_without_reseed`` is |u_new - u_old| (each input, in its unit) the swap would have made
+    without re-seeding and blending, ``jump`` what it made."""
+
+    def __init__(self, shadow: "Controller"):
+        self.values = {name: getattr(shadow, name) for name in GAIN_ATTRS}
+        self.applied = threading.Event()
+        self.applied_s = math.nan
+        self.step_without_reseed: tuple[float, ...] = ()
+        self.jump: tuple[float, ...] = ()
+        self.u_old: list[float] = []          # the old law's feedback on the swap's step
 
 
 class Controller:
@@ -205,6 +229,61 @@ class Controller:
         self._ground_down_m = None          # down (m) of the ground, when the flight started there
         self._ground_pending = False
         self._last = None
+        self._staged: StagedGains | None = None   # gains the next step swaps in (stage)
+        self._blend: list | None = None            # [offset per input, seconds left] after a swap
+
+    # --- a new design in flight --------------------------------------------------------------------
+
+    def stage(self, design, ccfg: ControllerConfig) -> StagedGains:
+        """Have the next step fly ``design`` with limits ``ccfg`` (same kind, states and inputs),
+        without a step in the command: the integrators take up the difference between the old
+        and the new law on that step's error, and what they cannot take fades out over
+        SWAP_BLEND_S. Everything is computed here, in the caller's thread (a controller built
+        for the new design); the step only copies it. Raises ValueError for a design that does
+        not fit. A design staged before the step took the last one replaces it."""
+        if (design.kind, tuple(design.state_order), tuple(design.input_order)) != (
+                self.design.kind, self.error_names, self.command_names):
+            raise ValueError(f"design {design.kind!r} over {list(design.state_order)} does not replace "
+                             f"{self.design.kind!r} over {list(self.error_names)}")
+        staged = StagedGains(Controller(design, self.vehicle, ccfg, self.mode, self.feedforward))
+        self._staged = staged
+        return staged
+
+    def _swap(self, staged: StagedGains, e: list[float], c: float, s: float) -> list[float]:
+        """Take ``staged`` on this step, whose error is ``e`` (the design's order): returns the
+        error with the re-seeded integrators. Loop thread only."""
+        K_old = self.K
+        for name, value in staged.values.items():
+            setattr(self, name, value)
+        ccfg = self.ccfg
+        if self.mode == "thrust-torque":
+            self.t_min_n = ccfg.min_thrust_frac * self.max_collective_n
+            self.t_max_n = ccfg.max_thrust_frac * self.max_collective_n
+        else:
+            self.t_min_n = ccfg.min_thrust_frac / self.thrust_per_n
+            self.t_max_n = ccfg.max_thrust_frac / self.thrust_per_n
+        ev = np.array(e)
+        u_old = -(K_old @ ev)
+        if self.has_integral:
+            cols = [self.error_names.index(n) for n in INTEGRAL_STATES if n in self.error_names]
+            # K_I dI = (K_old - K_new) e: the integrals (heading frame) that keep u where it was.
+            dI = np.linalg.lstsq(self.K[:, cols], (K_old - self.K) @ ev, rcond=None)[0]
+            d = dict(zip((self.error_names[i] for i in cols), dI.tolist()))
+            dx, dy = d.get("int_x", 0.0), d.get("int_y", 0.0)
+            I, lim = self._integral, self._integral_bounds
+            # heading -> world: the inverse of (c I0 + s I1, -s I0 + c I1)
+            for i, de in enumerate((c * dx - s * dy, s * dx + c * dy, d.get("int_z", 0.0), d.get("int_psi", 0.0))):
+                I[i] = min(max(I[i] + de, -lim[i]), lim[i])
+            world = {"int_x": c * I[0] + s * I[1], "int_y": -s * I[0] + c * I[1], "int_z": I[2], "int_psi": I[3]}
+            for i in cols:
+                ev[i] = world[self.error_names[i]]
+        u_new = -(self.K @ ev)
+        staged.u_old = u_old.tolist()
+        staged.step_without_reseed = tuple(abs(x) for x in ((K_old - self.K) @ np.array(e)).tolist())
+        offset = (u_old - u_new).tolist()
+        self._blend = [offset, SWAP_BLEND_S] if any(offset) else None
+        staged.applied_s = time.monotonic()
+        return ev.tolist()
 
     # --- precomputation -------------------------------------------------------------------------
 
@@ -287,6 +366,11 @@ class Controller:
         and tilt commands from an estimate drifting on the ground tip it over, as a heavy
         vehicle waiting for its thrust did on PX4), and the hover thrust is not learnt below
         AIRBORNE_HEIGHT_M."""
+        staged, self._staged = self._staged, None
+        if staged is not None:          # nothing flies yet: taken as it is
+            self._swap(staged, [0.0] * len(self.error_names), 1.0, 0.0)
+            staged.applied.set()
+        self._blend = None
         self._integral = [0.0, 0.0, 0.0, 0.0]
         self.conditioner.reset()
         self._last_sent = None          # the hover-thrust estimate itself is kept: it is the vehicle's
@@ -373,8 +457,23 @@ class Controller:
         if self.has_integral:
             full += (c * I[0] + s * I[1], -s * I[0] + c * I[1], I[2], I[3])
         e = [full[i] for i in self._idx]
+        staged = self._staged
+        if staged is not None:          # a design set in flight: swapped here, between two steps
+            self._staged = None
+            e = self._swap(staged, e, c, s)
         Ke = self.K.dot(np.array(e)).tolist()
         u = [-k for k in Ke]
+        blend = self._blend
+        if blend is not None:
+            offset, left = blend
+            share = left / SWAP_BLEND_S
+            u = [a + share * b for a, b in zip(u, offset)]
+            blend[1] = left - dt_s
+            if blend[1] <= 0.0:
+                self._blend = None
+        if staged is not None:
+            staged.jump = tuple(abs(a - b) for a, b in zip(u, staged.u_old))
+            staged.applied.set()
         u[0] += t_ff
         if self.mode == "rates" and self.feedforward:
             u[1] += p_ref

@@ -127,6 +127,13 @@ def register(subparsers) -> None:
                      help="sign and verify MAVLink 2 with the key in FILE (mode 0600; see below)")
     sig.add_argument("--signing", action="store_true",
                      help="the same with the key from $MAVLINK_SIGNING_KEY (64 hex digits)")
+    p.add_argument("--gcs", metavar="URL",
+                   help="also serve the controller's parameters (MAVLink parameter protocol, component 191) to "
+                   "a ground station on this pymavlink connection string, e.g. udpin:0.0.0.0:14551 "
+                   "(they are served on the vehicle link anyway, for a station the flight stack forwards)")
+    p.add_argument("--save-params-on-exit", action="store_true",
+                   help="write the parameters set in flight to the vehicle file when the run ends "
+                   "(atomically, comments kept; OFB_SAVE = 1 does it at once)")
     p.add_argument("--reconnect", type=int, default=0, metavar="N",
                    help="fly again after a broken link, up to N times (default 0: exit instead)")
     p.add_argument("--reconnect-wait-s", type=float, default=60.0, metavar="S",
@@ -260,10 +267,13 @@ def default_log_dir(root: str | Path = "logs") -> Path:
 
 def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_state: bool,
         link_kwargs: dict | None = None, echo=None, install_signals: bool = True,
-        reconnect: int = 0, reconnect_wait_s: float = 60.0):
+        reconnect: int = 0, reconnect_wait_s: float = 60.0, gcs: str | None = None,
+        save_params_on_exit: bool = False):
     """Open the log and the link, fly (again after a broken link, up to ``reconnect`` times),
     close both; returns the FlightResult. ``link_kwargs`` may hold ``signing_key`` (bytes) and
-    ``vehicle_address`` ((host, port))."""
+    ``vehicle_address`` ((host, port)). The controller's parameters are served over MAVLink
+    meanwhile (offboard.link.param_server), on the vehicle link and on ``gcs`` (a pymavlink
+    connection string) when given; ``save_params_on_exit`` writes what was set to the file."""
     from ..flight import ExitReason, Flight, Interrupt
     from ..link import open_link
     from ..logs import FlightLog, write_atomic
@@ -289,12 +299,15 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
 
     link = None
     result = None
+    params = None
+    session = None
     try:
         if setup.fc.busy_poll_us:
             link_kwargs["busy_poll_s"] = setup.fc.busy_poll_us * 1e-6
         link = open_link(backend, connect, on_frame=log.record_mavlink,
                          on_notice=lambda line: say("trust", line), **link_kwargs)
-        link_kwargs.pop("signing_key", None)
+        params = _serve_params(setup, link, gcs, link_kwargs.pop("signing_key", None), say,
+                               lambda: session.flight if session is not None else None)
 
         def make_flight(connected: bool) -> Flight:
             return Flight(link, setup.controller, setup.fc, setup.trajectory, setup.rate_hz,
@@ -322,15 +335,54 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
             for sig, h in old.items():
                 signal.signal(sig, h)
         link.transport.refusals.flush()
+        if save_params_on_exit:
+            say("param", params.live.save())
         result.counters = link.counters.as_dict()
         log.record_event(time.monotonic() - t_log0, "result", json.dumps(result.as_dict()))
         return result
     finally:
+        if params is not None:
+            params.close()
         if link is not None:
             link.close()
         log.close()
         if result is not None:
             write_atomic(Path(log_dir) / RESULT_NAME, json.dumps(result.as_dict(), indent=2) + "\n")
+
+
+@dataclasses.dataclass
+class ServedParams:
+    """The parameter server of one `offboard run` and what feeds it."""
+
+    live: object                    # offboard.params_tuner.LiveParams
+    server: object                  # offboard.link.param_server.ParamServer
+    gcs: object | None = None       # offboard.link.param_gcs.GcsEndpoint
+
+    def close(self) -> None:
+        if self.gcs is not None:
+            self.gcs.close()
+        self.server.close()
+
+
+def _serve_params(setup: FlightSetup, link, gcs: str | None, key: bytes | None, say, flight) -> ServedParams:
+    """Serve the controller's parameters on ``link`` (and on ``gcs``); ``flight()`` is the flight
+    flying now (None before the first), for the read-only figures."""
+    from ..link.param_gcs import GcsEndpoint
+    from ..link.param_server import ParamServer
+    from ..params_tuner import LiveParams
+
+    def figures() -> dict:
+        f = flight()
+        return f.figures() if f is not None else {}
+
+    live = LiveParams(setup.cfg, setup.controller, figures)
+    server = ParamServer(live, lambda: link.transport.target_system, on_event=say)
+    server.attach(link.transport)
+    served = ServedParams(live, server)
+    if gcs:
+        served.gcs = GcsEndpoint(gcs, server, signing_key=key)
+    server.start()
+    return served
 
 
 def signing_key_from_args(args) -> bytes | None:
@@ -366,8 +418,11 @@ def main(args) -> int:
         link_kwargs["signing_key"] = key
         print(f"offboard: signing on, key fingerprint {key_fingerprint(key)}", file=sys.stderr)
         del key
+    if args.gcs:
+        check_connect(args.gcs)
     result = fly(setup, args.connect, args.link, log_dir, args.sync == "state", link_kwargs,
-                 reconnect=args.reconnect, reconnect_wait_s=args.reconnect_wait_s)
+                 reconnect=args.reconnect, reconnect_wait_s=args.reconnect_wait_s, gcs=args.gcs,
+                 save_params_on_exit=args.save_params_on_exit)
     if args.json:
         out = result.as_dict()
         out["log_dir"] = str(log_dir)

@@ -46,6 +46,10 @@ class Receiver:
         self.log = log
         self.refusals = refusals          # offboard.link.trust.RefusalReporter
         self.handlers: list[Callable] = []
+        # Message type -> handler for requests addressed to this component by someone other than
+        # the vehicle (a ground station's PARAM_*, forwarded by the flight stack): handed over
+        # before the peer filter, after admission and signing; the handler only queues them.
+        self.requests: dict[str, Callable] = {}
         # msg id -> (decoder, counter key, handler(decoded tuple)) for the hot messages (see
         # set_fast_handlers, _recv_fast); a backend that needs pymavlink message objects for them
         # (MAVSDK: the raw bytes) registers none.
@@ -172,6 +176,10 @@ class Receiver:
         if v.admission is not None and not v.admit(msg, self._framer):
             return
         self.vehicle.track(msg)
+        request = self.requests.get(msg.get_type()) if self.requests else None
+        if request is not None:
+            request(msg)
+            return
         if v.target_system is not None and (
                 msg.get_srcSystem() != v.target_system
                 or (v.target_component is not None and msg.get_srcComponent() != v.target_component)):

@@ -153,6 +153,23 @@ class Transport:
             self._write(buf)
         self._count_tx(msg.get_type(), buf)
 
+    def send_as(self, msg, system_id: int) -> None:
+        """:meth:`send` with ``system_id`` as the frame's source system: the parameter server
+        answers as a component of the vehicle's system (offboard.link.param_server)."""
+        if self._conn is None:
+            raise LinkError("link not open")
+        with self._send_lock:
+            mav = self._conn.mav
+            own = mav.srcSystem
+            mav.srcSystem = system_id
+            try:
+                buf = msg.pack(mav)
+            finally:
+                mav.srcSystem = own
+            mav.seq = (mav.seq + 1) % 256
+            self._write(buf)
+        self._count_tx(msg.get_type(), buf)
+
     @property
     def signing(self) -> bool:
         return self._signed
