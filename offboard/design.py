@@ -431,8 +431,9 @@ def _warnings(loops: Mapping[str, LoopReport], rate_hz: float, ctrb: Controllabi
 # --- the designs -----------------------------------------------------------------------------------
 
 
-def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig) -> Design:
-    """Seed 001: second-order loops from (zeta, wn); four-state blocks from two pairs."""
+def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig, analyse: bool = True) -> Design:
+    """Seed 001: second-order loops from (zeta, wn); four-state blocks from two pairs.
+    ``analyse=False``: no per-loop analysis (``loops`` empty; see :func:`design`)."""
     m = design_model(vehicle, ccfg, "poles")
     A, B = m.A, m.B
     spec = {name: ccfg.poles.get(name, DEFAULT_POLES[name]) for name in DEFAULT_POLES}
@@ -448,6 +449,9 @@ def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig) -> Design:
         j = WRENCH_ORDER.index(inp)
         poles = np.concatenate([second_order_poles(spec[p].zeta, spec[p].wn_rad_s) for p in pairs])
         K[j, idx] = place(A[np.ix_(idx, idx)], B[idx, j:j + 1], poles)[0]
+    spec_out = {"poles": {k: {"zeta": v.zeta, "wn": v.wn_rad_s} for k, v in spec.items()}}
+    if not analyse:
+        return _finish(m, vehicle, ccfg, K, spec_out, {})
     loops = _loops("poles", STATE_ORDER, WRENCH_ORDER, A, B, K, None)
     # The roll and pitch entries report the attitude loop designed alone (seed 001's example);
     # inside the four-state block the same pair is kept and the position pair added.
@@ -459,8 +463,7 @@ def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig) -> Design:
         Kfull = np.zeros_like(K)
         Kfull[j, idx] = Kb[0]
         loops[name] = analyse_loop(name, states, inp, STATE_ORDER, WRENCH_ORDER, A, B, Kfull, None)
-    return _finish(m, vehicle, ccfg, K, {"poles": {k: {"zeta": v.zeta, "wn": v.wn_rad_s} for k, v in spec.items()}},
-                   loops)
+    return _finish(m, vehicle, ccfg, K, spec_out, loops)
 
 
 def _lqr_weights(states, inputs, vehicle, ccfg, integral=False):
@@ -477,7 +480,7 @@ def _lqr_weights(states, inputs, vehicle, ccfg, integral=False):
     return Q, R, spec
 
 
-def design_lqr(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str = "lqr") -> Design:
+def design_lqr(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str = "lqr", analyse: bool = True) -> Design:
     """LQR on the kind's model (:func:`design_model`): continuous (``lqr``, ``rates``,
     ``attitude``), zero-order hold at the loop rate (``dlqr``), or with integral action (``lqi``,
     and ``rates``/``attitude`` with ``integral = true``) by python-control's
@@ -493,7 +496,7 @@ def design_lqr(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str = "lqr"
         K = control.lqr(m.A, m.B, Q, R)[0]
     if integral and kind != "lqi":
         spec = {**spec, "integral": True}
-    return _finish(m, vehicle, ccfg, _clean(K), spec)
+    return _finish(m, vehicle, ccfg, _clean(K), spec, None if analyse else {})
 
 
 def _clean(K: np.ndarray) -> np.ndarray:
@@ -522,14 +525,17 @@ def _finish(m: LinearModel, vehicle: VehicleParams, ccfg: ControllerConfig, K: n
                   warnings=tuple(_warnings(loops, ccfg.rate_hz, ctrb)))
 
 
-def design(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str | None = None) -> Design:
-    """Design the controller of kind ``kind`` (default: the config's)."""
+def design(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str | None = None,
+           analyse: bool = True) -> Design:
+    """Design the controller of kind ``kind`` (default: the config's). ``analyse=False`` skips
+    the per-loop analysis (step metrics, ``loops`` empty, no per-loop warnings): most of a
+    design's time, and not needed to fly it (a design set in flight)."""
     kind = kind or ccfg.design
     if kind not in DESIGN_KINDS:
         raise ValueError(f"unknown design kind {kind!r} (one of {', '.join(DESIGN_KINDS)})")
     if kind == "poles":
-        return design_poles(vehicle, ccfg)
-    return design_lqr(vehicle, ccfg, kind)
+        return design_poles(vehicle, ccfg, analyse)
+    return design_lqr(vehicle, ccfg, kind, analyse)
 
 
 def design_from_gains(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str, K: np.ndarray,
@@ -633,7 +639,7 @@ def _continuous_model(d: Design) -> tuple[np.ndarray, np.ndarray]:
 
 def closed_loop_problems(d: Design) -> list[str]:
     """Why ``d`` must not be flown (empty: it may): not controllable, a closed-loop pole that does
-    not decay (continuous, and sampled at the loop rate with a zero-order hold), a loop too fast
+    not decay (continuous, and sampled at the loop rate with a zero-order hold), a mode too fast
     for the loop rate, a phase margin below :data:`MIN_PHASE_MARGIN_DEG` once the loop's delay
     is taken."""
     out = []
@@ -654,7 +660,12 @@ def closed_loop_problems(d: Design) -> list[str]:
     rho = float(np.max(np.abs(np.linalg.eigvals(Ad - Bd @ K))))
     if rho >= 1.0:
         out.append(f"unstable at {d.rate_hz:g} Hz: sampled closed loop has |z| = {rho:.3f} >= 1")
-    out += [w for w in d.warnings if "too fast" in w]
+    # As _warnings says of a loop, on the whole closed loop (its modes are the loops').
+    w_max = MAX_POLE_FRACTION_OF_SAMPLE * 2 * math.pi * d.rate_hz
+    fastest = float(np.max(np.abs(poles)))
+    if fastest > w_max:
+        out.append(f"too fast for the loop rate: a closed-loop mode at {fastest:.1f} rad/s > "
+                   f"{MAX_POLE_FRACTION_OF_SAMPLE:g} x 2 pi x {d.rate_hz:g} Hz = {w_max:.1f} rad/s")
     if not out:
         for m in input_margins(d):
             if m.phase_margin_delayed_deg < MIN_PHASE_MARGIN_DEG:

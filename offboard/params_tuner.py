@@ -99,7 +99,7 @@ class LiveParams:
             except ConfigError as e:
                 return SetResult(False, self.value(i), f"{pid}: {e.problem}")
             try:
-                d = design(self.cfg.vehicle, ccfg, self.kind)
+                d = design(self.cfg.vehicle, ccfg, self.kind, analyse=False)
             except (ValueError, ArithmeticError, RuntimeError) as e:   # a solver that gives up
                 return SetResult(False, self.value(i), f"{pid}: no design: {e}")
             problems = closed_loop_problems(d)

@@ -87,6 +87,9 @@ class SimBridge:
         self.trust = TrustGate(sysid, compid, signing=any(ep.signing is not None for ep in endpoints),
                                peer_sysid=peer_sysid, peer_compid=peer_compid)
         self._refused_warned_total = 0
+        # --forward (PX4's MAV_x_FORWARD): frames not for this vehicle alone go to the other endpoints.
+        self.forwarding = False
+        self.forwarded = 0
         self.est = self.estimator.update(self.plant.snapshot())
         self._phase = 0
         self.setpoints_received = 0
@@ -278,6 +281,8 @@ class SimBridge:
                     break
                 n += 1
                 for msg in ep.decode(data, self.bad):
+                    if self.forwarding and self.forward(ep, msg):
+                        continue
                     try:
                         self.handle(ep, msg)
                     except Exception as exc:  # noqa: BLE001 - one bad message never stops the vehicle
@@ -290,6 +295,21 @@ class SimBridge:
                 if lockstep and wall_s() >= self._next_due["wall"]:
                     break
         return n
+
+    def forward(self, ep: Endpoint, msg) -> bool:
+        """PX4's forwarding (Mavlink::forward_message): a frame with no target, a broadcast one,
+        or one for another system or component goes out as it came (its signature too) on every
+        other endpoint. True when it was for someone else only (not to be handled here)."""
+        ts = getattr(msg, "target_system", None)
+        tc = getattr(msg, "target_component", 0)
+        if ts == self.sysid and tc == self.compid:
+            return False
+        buf = bytes(msg.get_msgbuf())
+        for other in self.endpoints:
+            if other is not ep:
+                other.link.write(buf)
+                self.forwarded += 1
+        return ts is not None and (ts not in (0, self.sysid) or tc not in (0, self.compid))
 
     def _for_us(self, msg) -> bool:
         ts = getattr(msg, "target_system", 0)

@@ -125,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only this system id may command the vehicle (default: any but the vehicle)")
     p.add_argument("--peer-compid", type=_sysid, default=None, metavar="N",
                    help="with --peer-sysid: only this component id of it")
+    p.add_argument("--forward", action="store_true",
+                   help="forward between the endpoints what is not for this vehicle alone (a ground station's "
+                        "requests to a companion, the companion's answers), as PX4 does with MAV_x_FORWARD")
     p.add_argument("--log", metavar="DIR", default=None,
                    help="write DIR/state.csv (true state each control tick) and DIR/events.jsonl")
     p.add_argument("--json-status", action="store_true",
@@ -224,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
                   step_s=(args.step_ms or 4.0) / 1000.0)
     bridge = SimBridge(cfg, sim, endpoints, clock, seed=args.seed, sysid=args.sysid, compid=args.compid,
                        log_dir=args.log, peer_sysid=args.peer_sysid, peer_compid=args.peer_compid)
+    bridge.forwarding = args.forward
     boot.done.set()
     boot.join()
     stop["bridge"] = bridge
