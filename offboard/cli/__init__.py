@@ -9,7 +9,7 @@ import sys
 from ..config import ConfigError
 
 # Subcommand modules, in the order --help lists them.
-SUBCOMMANDS = ("tune", "run", "check", "demo", "robust", "plot", "keygen", "service")
+SUBCOMMANDS = ("tune", "run", "params", "check", "demo", "robust", "plot", "keygen", "service")
 
 
 def build_parser() -> argparse.ArgumentParser:
