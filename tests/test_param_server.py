@@ -245,7 +245,7 @@ class MavProxy:
 
 
 def test_roll_wn_change_mid_flight_is_bumpless(tmp_path):
-    # Pole placement flies thrust + torques: roll wn 8 -> 13 rad/s while tracking the figure-8.
+    # Pole placement flies thrust + torques: roll wn x 1.5 while tracking the figure-8.
     cfg = quick_config(tmp_path, controller={"design": "poles"}, options={"figure8": {"period_s": 12.0}})
     port, gport = free_udp_port(), free_udp_port()
     sim = Sim(cfg, port, lockstep=False, log_path=tmp_path / "sim.log")
@@ -256,11 +256,12 @@ def test_roll_wn_change_mid_flight_is_bumpless(tmp_path):
         run.wait_phase("track")
         sysid = gcs.hello().get_srcSystem()
         got, _ = gcs.list(sysid)
-        before = {m.param_id: m.param_value for m in got.values()}
-        assert before["OFB_RLL_WN"] == pytest.approx(8.0)
-        m, took = gcs.set(sysid, "OFB_RLL_WN", 13.0)
-        assert m is not None and m.param_value == pytest.approx(13.0)
-        assert until(lambda: any("OFB_RLL_WN = 13" in e and "in force" in e for e in run.events()), 10.0), run.events()
+        wn = {m.param_id: m.param_value for m in got.values()}["OFB_RLL_WN"]
+        new = round(wn * 1.5, 1)
+        m, took = gcs.set(sysid, "OFB_RLL_WN", new)
+        assert m is not None and m.param_value == pytest.approx(new)
+        assert until(lambda: any(f"OFB_RLL_WN = {new:g} set" in e and "in force" in e for e in run.events()), 10.0), \
+            run.events()
     finally:
         gcs.close()
     code = None
@@ -273,10 +274,10 @@ def test_roll_wn_change_mid_flight_is_bumpless(tmp_path):
             run.stop()
         sim.stop()
     assert code == 0, run.stderr()
-    line = next(e for e in run.events() if "OFB_RLL_WN = 13" in e and "in force" in e)
+    line = next(e for e in run.events() if f"OFB_RLL_WN = {new:g} set" in e and "in force" in e)
     step, without = map(float, re.search(r"command step ([0-9.e+-]+) \(without re-seeding ([0-9.e+-]+)\)", line).groups())
     # The controller's own measure at the swap: |u_sent - u_old law| on that step, per input.
-    print(f"\nmeasured: roll wn 8 -> 13 in flight: command step {step:.3g} N m at the swap, "
+    print(f"\nmeasured: roll wn {wn:g} -> {new:g} rad/s in flight: command step {step:.3g} N m at the swap, "
           f"{without:.3g} N m without re-seeding and blending; {line}")
     assert step <= 1e-6 * max(1.0, without) and without > 0
     # And in the flight's own log: the torque's step-to-step change around the swap is no larger

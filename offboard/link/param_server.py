@@ -7,8 +7,9 @@ The receive path only queues a request (:meth:`ParamServer.request`, called from
 receive thread or a ground-station endpoint's); one worker thread answers, designs and streams,
 so nothing on the loop's path waits for it. A list is streamed one PARAM_VALUE every
 :data:`LIST_GAP_S`, so a ground station's sync never crowds the setpoint stream out of the
-socket or the send lock; a list request on a channel whose list is still streaming is taken by
-the stream under way (a flood of requests costs a queue entry each, no more). A refused
+socket or the send lock; a list request on a channel whose list is still streaming makes the
+stream go on round to where it is (every index once more from then), so a flood of requests
+costs a queue entry each and a stream at that pace, no more. A refused
 PARAM_SET is answered with the value still in force and a STATUSTEXT saying why. On a channel
 that signs, an unsigned PARAM_SET is refused the same way (offboard.link.param_gcs lets unsigned
 reads through).
@@ -91,7 +92,7 @@ class ParamServer:
         # (what, request wall s, answered s, in force s or None): PARAM_SET timings (bench/params_sync.py)
         self.set_timings: list[dict] = []
         self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_MAX)
-        self._lists: dict[int, list] = {}      # id(channel) -> [channel, next index, next send s]
+        self._lists: dict[int, list] = {}      # id(channel) -> [channel, next index, next send s, left to send]
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._next_hb = 0.0
@@ -190,9 +191,13 @@ class ParamServer:
         self.counts["requests"] += 1
         t = msg.get_type()
         if t == "PARAM_REQUEST_LIST":
-            if self._for_us(msg, any_component=True) and id(ch) not in self._lists:
-                self.counts["lists"] += 1
-                self._lists[id(ch)] = [ch, 0, time.monotonic()]
+            if self._for_us(msg, any_component=True):
+                entry = self._lists.get(id(ch))
+                if entry is None:
+                    self.counts["lists"] += 1
+                    self._lists[id(ch)] = [ch, 0, time.monotonic(), len(self.params.table)]
+                else:       # streaming already: it goes on round to where it is now
+                    entry[3] = len(self.params.table)
         elif t == "PARAM_REQUEST_READ":
             if not self._for_us(msg, any_component=True):
                 return
@@ -207,14 +212,14 @@ class ParamServer:
         now = time.monotonic()
         n = len(self.params.table)
         for key, entry in list(self._lists.items()):
-            ch, i, due = entry
+            ch, i, due, left = entry
             if now < due:
                 continue
             self._send(ch, self._value_msg(i))
-            if i + 1 >= n:
+            if left <= 1:
                 del self._lists[key]
             else:
-                entry[1], entry[2] = i + 1, max(due + self.list_gap_s, now)
+                entry[1:] = [(i + 1) % n, max(due + self.list_gap_s, now), left - 1]
 
     def _set(self, msg, ch: Channel, t_rx: float) -> None:
         pid = param_id(msg.param_id)
