@@ -97,9 +97,20 @@ class Gcs:
         return got
 
     def list(self, sysid: int, target_component: int = COMP, timeout_s: float = 10.0) -> tuple[dict, float]:
+        """PARAM_REQUEST_LIST, then (as MAVProxy and QGC do) PARAM_REQUEST_READ of each index
+        still missing after a second of silence; (values by index, seconds); ``self.reread`` says
+        how many were asked again."""
         t0 = time.monotonic()
         self.conn.mav.param_request_list_send(sysid, target_component)
-        got = self.values(timeout_s, lambda g: g and len(g) == next(iter(g.values())).param_count)
+        done = lambda g: g and len(g) == next(iter(g.values())).param_count  # noqa: E731
+        got = self.values(1.0, done)
+        self.reread = 0
+        while not done(got) and time.monotonic() - t0 < timeout_s:
+            n = next(iter(got.values())).param_count if got else 0
+            for i in sorted(set(range(n)) - set(got)):
+                self.conn.mav.param_request_read_send(sysid, COMP, b"", i)
+                self.reread += 1
+            got.update(self.values(1.0, lambda g: done({**got, **g})))
         return got, time.monotonic() - t0
 
     def reply(self, want, timeout_s: float = 5.0):
@@ -371,7 +382,8 @@ def test_px4_forwards_the_list_to_offboard(px4_sitl, tmp_path):
         got, took = gcs.list(sysid, target_component=COMP, timeout_s=20.0)
         n = next(iter(got.values())).param_count
         assert sorted(got) == list(range(n)) and all(m.get_srcSystem() == sysid for m in got.values())
-        print(f"\nmeasured: list of {n} through PX4 SITL's forwarding in {took * 1e3:.0f} ms")
+        print(f"\nmeasured: list of {n} through PX4 SITL's forwarding in {took * 1e3:.0f} ms "
+              f"({gcs.reread} asked again by index)")
         m, took = gcs.set(sysid, "OFB_MAXS_PHI", 0.25)
         assert m is not None and m.param_value == pytest.approx(0.25)
         print(f"measured: PARAM_SET through PX4 answered in {took * 1e3:.1f} ms")

@@ -33,7 +33,10 @@ from .px4 import MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER, MAV_TYPE_O
 
 PARAM_TYPES = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
 MAV_COMP_ID_ALL = 0
-LIST_GAP_S = 0.002           # between two PARAM_VALUEs of a list: 45 parameters in about 0.1 s
+# Between two PARAM_VALUEs of a list: 45 parameters in about 0.23 s. PX4 SITL's forwarding (a
+# ring buffer of about two messages' size per link, emptied once per MAVLink loop) lost two of
+# 28 at 2 ms, none at 5 ms (tests/test_param_server.py, 2026-12-18).
+LIST_GAP_S = 0.005
 QUEUE_MAX = 256              # requests waiting; beyond, dropped and counted (a flood)
 IDLE_WAIT_S = 0.2
 HEARTBEAT_PERIOD_S = 1.0
