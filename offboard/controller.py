@@ -229,7 +229,10 @@ class Controller:
         self._ground_down_m = None          # down (m) of the ground, when the flight started there
         self._ground_pending = False
         self._last = None
-        self._staged: StagedGains | None = None   # gains the next step swaps in (stage)
+        # Gains the next step swaps in (stage): written by the staging thread only; the loop
+        # takes one when it is not the one it took last (no lost update, no lock).
+        self._staged: StagedGains | None = None
+        self._taken: StagedGains | None = None
         self._blend: list | None = None            # [offset per input, seconds left] after a swap
 
     # --- a new design in flight --------------------------------------------------------------------
@@ -366,8 +369,9 @@ class Controller:
         and tilt commands from an estimate drifting on the ground tip it over, as a heavy
         vehicle waiting for its thrust did on PX4), and the hover thrust is not learnt below
         AIRBORNE_HEIGHT_M."""
-        staged, self._staged = self._staged, None
-        if staged is not None:          # nothing flies yet: taken as it is
+        staged = self._staged
+        if staged is not self._taken:   # nothing flies yet: taken as it is
+            self._taken = staged
             self._swap(staged, [0.0] * len(self.error_names), 1.0, 0.0)
             staged.applied.set()
         self._blend = None
@@ -458,8 +462,10 @@ class Controller:
             full += (c * I[0] + s * I[1], -s * I[0] + c * I[1], I[2], I[3])
         e = [full[i] for i in self._idx]
         staged = self._staged
-        if staged is not None:          # a design set in flight: swapped here, between two steps
-            self._staged = None
+        if staged is self._taken:
+            staged = None
+        else:                           # a design set in flight: swapped here, between two steps
+            self._taken = staged
             e = self._swap(staged, e, c, s)
         Ke = self.K.dot(np.array(e)).tolist()
         u = [-k for k in Ke]

@@ -98,9 +98,8 @@ LANDED_STATE_ON_GROUND = 1
 # DO_SET_MODE OFFBOARD attempts: on a link losing 20 % each way one attempt gets through with its
 # ACK 64 % of the time; five leave a 0.03 % chance the command never arrived.
 OFFBOARD_RETRIES = 5
-# Flight.figures: the loop rate over at least this window (s), the latency over the last N steps.
+# Flight.figures: the loop rate over at least this window (s).
 FIGURE_WINDOW_S = 1.0
-FIGURE_SAMPLES = 2000
 OFFBOARD_RESENDS = 2           # times OFFBOARD is asked again when no HEARTBEAT confirms it
 
 
@@ -278,14 +277,15 @@ class Flight:
     def figures(self) -> dict[str, float]:
         """The running flight's figures, safe to call from another thread (the parameter
         server's): ``loop_hz`` (airborne steps a second since the last call, at least
-        FIGURE_WINDOW_S ago), ``latency_ms_p99`` (state to setpoint, last FIGURE_SAMPLES steps),
+        FIGURE_WINDOW_S ago), ``latency_ms_p99`` (state to setpoint, the last
+        offboard.loop.RECENT_SAMPLES airborne steps),
         ``track_rms_m`` (position error in TRACK so far). NaN where there is none yet."""
         now, steps = time.monotonic(), self.stats.steps
         t0, n0, hz = self._figure_mark
         if now - t0 >= FIGURE_WINDOW_S:
             hz = (steps - n0) / (now - t0)
             self._figure_mark = (now, steps, hz)
-        recent = self.stats.latency_s[-FIGURE_SAMPLES:]     # a copy: the loop appends to the original
+        recent = self.stats.recent_latency_s()              # a copy: the loop writes the original
         p99 = float(np.percentile(np.frombuffer(recent, dtype=float), 99)) * 1e3 if len(recent) else math.nan
         n = self._track_n
         rms = math.sqrt(self._track_sq_err_m2 / n) if n else math.nan

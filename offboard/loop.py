@@ -21,6 +21,8 @@ from .link.arrival import spin_yield
 # Timing samples kept per list: beyond this a uniform reservoir sample of all steps, so a long
 # flight's memory stays flat while its percentiles still describe the whole flight.
 MAX_TIMING_SAMPLES = 50_000
+# The latest latencies kept apart (a ring), for a figure of the loop as it runs now.
+RECENT_SAMPLES = 2000
 
 
 class Pacer:
@@ -116,6 +118,12 @@ class LoopStats:
     steps: int = 0
     max_samples: int = MAX_TIMING_SAMPLES
     _rng: random.Random = field(default_factory=lambda: random.Random(0), repr=False)
+    _recent: array = field(default_factory=lambda: array("d"), repr=False)
+
+    def recent_latency_s(self) -> array:
+        """A copy of the latest RECENT_SAMPLES latencies (s), oldest first not guaranteed; safe
+        from another thread (one array copy, atomic under the GIL)."""
+        return self._recent[:]
 
     def add(self, state_age_s: float, compute_s: float, send_s: float) -> bool:
         """Record one step; True when it missed its deadline (took longer than one period)."""
@@ -130,6 +138,11 @@ class LoopStats:
             if i < self.max_samples:
                 for xs, x in zip(lists, sample):
                     xs[i] = x
+        recent = self._recent
+        if len(recent) < RECENT_SAMPLES:
+            recent.append(sample[3])
+        else:
+            recent[self.steps % RECENT_SAMPLES] = sample[3]
         missed = compute_s + send_s > self.period_s
         self.deadline_misses += int(missed)
         return missed

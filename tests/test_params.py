@@ -118,7 +118,7 @@ def test_refused_values_keep_the_value_in_force(pid, value, why):
     r = live.set(pid, value)
     assert not r.ok and why in r.why, r.why
     assert r.value == before or (math.isnan(r.value) and math.isnan(before))
-    assert live.controller._staged is None
+    assert live.controller._staged is None or live.controller._staged is live.controller._taken
 
 
 def test_an_unstable_pole_placement_is_refused():
