@@ -588,7 +588,7 @@ def modal_sum(m: ModalResponse) -> np.ndarray:
 MIN_PHASE_MARGIN_DEG = 30.0
 DELAY_PERIODS = 1.0
 MARGIN_GRID = 120
-MARGIN_BISECTIONS = 20
+MARGIN_BISECTIONS = 12
 
 
 @dataclass(frozen=True)
