@@ -106,10 +106,15 @@ class Gcs:
             raise RuntimeError(f"list of component {component}: {len(got)} of {count[0]} in {timeout_s:g} s")
         return t_last - t0, count[0], reread
 
-    def read(self, component: int, pid: str, timeout_s: float = 3.0):
-        self.conn.mav.param_request_read_send(self.sysid, component, pid.encode(), -1)
-        got = self._values(component, timeout_s, lambda g: any(m.param_id == pid for m in g.values()))
-        return next((m for m in got.values() if m.param_id == pid), None)
+    def read(self, component: int, pid: str, timeout_s: float = 2.0, tries: int = 3):
+        """PARAM_REQUEST_READ by name (asked again when no answer comes: UDP)."""
+        for _ in range(tries):
+            self.conn.mav.param_request_read_send(self.sysid, component, pid.encode(), -1)
+            got = self._values(component, timeout_s, lambda g: any(m.param_id == pid for m in g.values()))
+            m = next((m for m in got.values() if m.param_id == pid), None)
+            if m is not None:
+                return m
+        raise RuntimeError(f"no PARAM_VALUE of {pid} from component {component} after {tries} requests")
 
     def set(self, component: int, pid: str, value: float, ptype: int, timeout_s: float = 3.0) -> float:
         """ms from PARAM_SET to its PARAM_VALUE with the value set (NaN when none came)."""
@@ -144,6 +149,10 @@ def events(log_dir: Path, kind: str) -> list[str]:
         return []
     with open(path, newline="") as f:
         return [r["message"] for r in csv.DictReader(f) if r["kind"] == kind]
+
+
+def answered(ms: list[float]) -> list[float]:
+    return [x for x in ms if x == x]
 
 
 def wait_for(pred, timeout_s: float, what: str) -> None:
@@ -222,13 +231,16 @@ def main(argv: list[str] | None = None) -> int:
     result: dict[str, Any] = {
         "px4_instance": px4.instance, "config": str(CONFIG), "mode": "rates",
         "offboard": {"params": counts.get("offboard"), "list_s": summarize(rows["offboard"]["list_s"]),
-                     "reread": rereads["offboard"], "set_ms": summarize(rows["offboard"]["set_ms"]),
+                     "reread": rereads["offboard"], "set_ms": summarize(answered(rows["offboard"]["set_ms"])),
+                     "unanswered_sets": len(rows["offboard"]["set_ms"]) - len(answered(rows["offboard"]["set_ms"])),
                      "in_force_ms": summarize(in_force)},
         "px4": {"params": counts.get("px4"), "list_s": summarize(rows["px4"]["list_s"]), "reread": rereads["px4"],
-                "set_ms": summarize(rows["px4"]["set_ms"])},
+                "set_ms": summarize(answered(rows["px4"]["set_ms"])),
+                "unanswered_sets": len(rows["px4"]["set_ms"]) - len(answered(rows["px4"]["set_ms"]))},
         "latency_p99_ms": {"quiet": quiet, "flood": flood, "flood_requests": flooded,
                            "flood_rate_hz": flooded / args.window_s, "loop_hz": loop_hz},
-        "targets": TARGETS,
+        "targets": TARGETS, "smoke": args.smoke,
+        "set_events": events(log_dir, "param")[-6:],
     }
     o = result["offboard"]
     result["targets_met"] = {"list_s": o["list_s"]["max"] < TARGETS["list_s"],
@@ -249,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"offboard loop latency p99: {lat['quiet']:.2f} ms quiet, {lat['flood']:.2f} ms under "
           f"{lat['flood_rate_hz']:.0f} PARAM_REQUEST_LIST/s (loop {lat['loop_hz']:.0f} Hz)")
     print(f"targets met: {result['targets_met']}")
-    print(write_result("params_sync", result, args.out, args.smoke))
+    print(f"wrote {write_result('params_sync', result, args.out, args.smoke)}")
     return 0
 
 

@@ -120,3 +120,19 @@ def test_batch_sim_smoke(tmp_path):
     assert [s["workers"] for s in doc["sweeps"]] == [1, 2]
     assert {b["backend"] for b in doc["batch"]} == {"numba", "numpy"}
     assert all(b["vehicle_steps"] > 0 for b in doc["batch"])
+
+
+@pytest.mark.timeout(HANG_GUARD_S)
+def test_params_sync_smoke(tmp_path):
+    # offboard's parameter service beside PX4's own, on PX4 SITL (skips without it, as px4_sitl does)
+    from offboard.pytest_plugin import _require
+    from offboard.sitl import PX4
+    _require(PX4)
+    doc = smoke("params_sync", tmp_path)
+    assert doc["smoke"] is True
+    for who in ("offboard", "px4"):
+        r = doc[who]
+        assert r["params"] > 0 and r["list_s"]["n"] == 2 and r["set_ms"]["n"] == 4
+        assert 0 < r["list_s"]["min"] <= r["list_s"]["max"] and finite_positive(r["set_ms"]["p50"])
+    assert doc["offboard"]["in_force_ms"]["n"] >= 1
+    assert finite_positive(doc["latency_p99_ms"]["quiet"]) and finite_positive(doc["latency_p99_ms"]["flood"])
