@@ -220,3 +220,23 @@ def test_readme_holds_the_same_table():
 def test_params_cli_bad_file_is_one_line(tmp_path, capsys):
     assert main(["params", "--config", str(tmp_path / "none.toml")]) == 2
     assert capsys.readouterr().err.strip().count("\n") == 0
+
+
+def test_a_bad_gcs_url_is_one_line(tmp_path, capsys):
+    assert main(["run", "--config", str(REPO / "configs" / "x500.toml"), "--gcs", "bogus:thing"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("offboard: error: --gcs: 'bogus:thing'") and "\n" not in err
+
+
+def test_a_busy_gcs_port_is_one_line(tmp_path, capsys):
+    import socket
+    from offboard.cli.demo import free_udp_port
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        busy = s.getsockname()[1]
+        code = main(["run", "--config", str(REPO / "configs" / "x500.toml"), "--connect",
+                     f"udpin:127.0.0.1:{free_udp_port()}", "--gcs", f"udpin:127.0.0.1:{busy}",
+                     "--log-dir", str(tmp_path / "log")])
+    assert code == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
+    assert lines == [f"offboard: error: --gcs: cannot open 'udpin:127.0.0.1:{busy}': [Errno 98] Address already in use"]

@@ -336,7 +336,10 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
                 signal.signal(sig, h)
         link.transport.refusals.flush()
         if save_params_on_exit:
-            say("param", params.live.save())
+            try:
+                say("param", f"--save-params-on-exit: {params.live.save()}")
+            except (OSError, ConfigError) as e:
+                say("warning", f"--save-params-on-exit: not saved: {e}")
         result.counters = link.counters.as_dict()
         log.record_event(time.monotonic() - t_log0, "result", json.dumps(result.as_dict()))
         return result
@@ -380,7 +383,11 @@ def _serve_params(setup: FlightSetup, link, gcs: str | None, key: bytes | None, 
     server.attach(link.transport)
     served = ServedParams(live, server)
     if gcs:
-        served.gcs = GcsEndpoint(gcs, server, signing_key=key)
+        from ..link import LinkError
+        try:
+            served.gcs = GcsEndpoint(gcs, server, signing_key=key)
+        except LinkError as e:
+            raise ConfigError("--gcs", "", str(e).removeprefix("--gcs: ")) from None
     server.start()
     return served
 
@@ -419,7 +426,11 @@ def main(args) -> int:
         print(f"offboard: signing on, key fingerprint {key_fingerprint(key)}", file=sys.stderr)
         del key
     if args.gcs:
-        check_connect(args.gcs)
+        from ..connection import ConnectionStringError, parse_connection
+        try:
+            parse_connection(args.gcs)
+        except ConnectionStringError as e:
+            raise ConfigError("--gcs", "", str(e)) from None
     result = fly(setup, args.connect, args.link, log_dir, args.sync == "state", link_kwargs,
                  reconnect=args.reconnect, reconnect_wait_s=args.reconnect_wait_s, gcs=args.gcs,
                  save_params_on_exit=args.save_params_on_exit)
