@@ -142,7 +142,8 @@ def test_list_read_and_set_over_gcs_while_flying(tmp_path):
     cfg = hover_config(tmp_path)
     port, gport = free_udp_port(), free_udp_port()
     sim = Sim(cfg, port, lockstep=False, log_path=tmp_path / "sim.log")
-    run = Run(cfg, port, tmp_path / "log", "--gcs", f"udpin:127.0.0.1:{gport}")
+    comments = [line for line in cfg.read_text().splitlines() if line.strip().startswith("#")]
+    run = Run(cfg, port, tmp_path / "log", "--gcs", f"udpin:127.0.0.1:{gport}", "--save-params-on-exit")
     gcs = Gcs(f"udpout:127.0.0.1:{gport}")
     try:
         run.wait_phase("track")
@@ -185,6 +186,11 @@ def test_list_read_and_set_over_gcs_while_flying(tmp_path):
     assert code == 130, run.stderr()
     in_force = [e for e in events if "OFB_MAXS_PHI = 0.25 set on" in e and "in force" in e]
     assert in_force and re.search(r"command step [0-9.e+-]+ \(without re-seeding", in_force[0]), events
+    # --save-params-on-exit: the value set in flight is in the file, its comments kept.
+    from offboard.config import load_config
+    assert load_config(cfg).controller.max_state["phi"] == pytest.approx(0.25)
+    text = cfg.read_text()
+    assert all(line in text for line in comments) and any("wrote OFB_MAXS_PHI" in e for e in events), events
 
 
 def test_mavproxy_lists_and_sets_through_sim_bridge_forwarding(tmp_path):
