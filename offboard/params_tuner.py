@@ -26,7 +26,7 @@ from .controller import Controller, StagedGains
 from .design import (DEFAULT_MAX_INTEGRAL, DEFAULT_MAX_STATE, DEFAULT_POLES, Design, closed_loop_problems, design,
                      default_max_input)
 from .gains_file import atomic_write_text, write_gains
-from .params import ACTION, DESIGN, FIGURE, FIGURES, LIMIT, SAVE_ID, ParamSpec, params_for
+from .params import ACTION, DESIGN, FIGURE, FIGURES, LIMIT, ParamSpec, params_for
 
 
 @dataclass(frozen=True)
@@ -197,4 +197,3 @@ def _with(ccfg, p: ParamSpec, value: float):
     return dataclasses.replace(ccfg, **{head: float(value)})
 
 
-__all__ = ["FIGURES", "SAVE_ID", "LiveParams", "SetResult"]

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import tomlkit
 
 from offboard.cli import main
 from offboard.config import ControllerConfig, LoopSpec, keys_of, load_config
