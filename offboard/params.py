@@ -11,25 +11,22 @@ Which parameters a process serves is fixed when it starts (:func:`params_for`): 
 design kind it flies, over that design's states and inputs; the parameter protocol wants a set
 that does not change for the life of the component. Ids are at most 16 characters, all with
 the prefix :data:`PREFIX`. INT32 values travel bytewise in PARAM_VALUE's float field
-(MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE, as PX4 does): :func:`encode`, :func:`decode`.
+(MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE, as PX4 does): offboard.link.param_server's
+``encode`` and ``decode``.
 """
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass
 from typing import Any
 
 from .config import (DESIGN_KINDS, INPUT_NAMES, INTEGRAL_NAMES, POLE_LOOPS, STATE_NAMES, Check, ControllerConfig,
                      LoopSpec, bounds, keys_of)
 from .controller import UNITS
+from .link.param_server import INT32, REAL32, TYPE_NAMES
 
 PREFIX = "OFB_"
 MAX_ID_LEN = 16
-# MAV_PARAM_TYPE
-REAL32 = 9
-INT32 = 6
-TYPE_NAMES = {REAL32: "REAL32", INT32: "INT32"}
 
 # What each parameter group is (ParamSpec.group).
 DESIGN, LIMIT, FIGURE, ACTION = "design", "limit", "figure", "action"
@@ -205,32 +202,6 @@ def params_for(kind: str, states: tuple[str, ...], inputs: tuple[str, ...]) -> t
             continue
         out.append(p)
     return tuple(out)
-
-
-# --- the wire -----------------------------------------------------------------------------------
-
-def encode(p: ParamSpec, value: float) -> float:
-    """The float PARAM_VALUE / PARAM_SET carries for ``value``: itself (REAL32), or an INT32's
-    four bytes read as a float (bytewise encoding)."""
-    if p.type == INT32:
-        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-    return float(value)
-
-
-def decode(p: ParamSpec, wire: float, wire_type: int) -> float:
-    """The value a PARAM_SET's float field means for ``p`` (the sender's type ``wire_type``: an
-    INT32 sent bytewise is read back from its bytes; a REAL32 for an INT32 parameter is taken as
-    the number it holds, as some ground stations send it)."""
-    if p.type == INT32 and wire_type == INT32:
-        return float(struct.unpack("<i", struct.pack("<f", wire))[0])
-    return float(wire)
-
-
-def param_id(raw: Any) -> str:
-    """A PARAM_* message's param_id as text (pymavlink gives str or bytes, NUL-padded)."""
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "replace")
-    return str(raw).split("\x00", 1)[0]
 
 
 def markdown_table(params: tuple[ParamSpec, ...] | None = None) -> str:

@@ -195,5 +195,3 @@ def _with(ccfg, p: ParamSpec, value: float):
     if head in ("max_state", "max_input", "max_integral"):
         return dataclasses.replace(ccfg, **{head: {**getattr(ccfg, head), p.path[1]: float(value)}})
     return dataclasses.replace(ccfg, **{head: float(value)})
-
-

@@ -17,7 +17,8 @@ from offboard.controller import Controller
 from offboard.design import DEFAULT_POLES, closed_loop_problems, design
 from offboard.frames import euler_to_quat
 from offboard.gains_file import load_or_design, write_gains
-from offboard.params import (INT32, MAX_ID_LEN, PREFIX, REAL32, SAVE_ID, all_params, decode, encode, markdown_table,
+from offboard.link.param_server import INT32, REAL32, decode, encode
+from offboard.params import (MAX_ID_LEN, PREFIX, SAVE_ID, all_params, markdown_table,
                              params_for)
 from offboard.params_tuner import LiveParams
 from offboard.state import VehicleState

@@ -21,17 +21,21 @@ from __future__ import annotations
 
 import math
 import queue
+import struct
 import threading
 import time
-from typing import Callable, Protocol
+from typing import Any, Callable, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from ..params import decode, encode, param_id
 from .heartbeat import MAV_STATE_ACTIVE, MAVLINK_VERSION
 from .px4 import MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER, MAV_TYPE_ONBOARD_CONTROLLER
 
 PARAM_TYPES = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
+# MAV_PARAM_TYPE of the values served
+REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
+INT32 = mavlink.MAV_PARAM_TYPE_INT32
+TYPE_NAMES = {REAL32: "REAL32", INT32: "INT32"}
 MAV_COMP_ID_ALL = 0
 # Between two PARAM_VALUEs of a list: 45 parameters in about 0.23 s. PX4 SITL's forwarding (a
 # ring buffer of about two messages' size per link, emptied once per MAVLink loop) lost two of
@@ -46,6 +50,32 @@ MAV_SEVERITY_INFO = 6
 # While a staged design waits for the loop, the worker looks this often whether it was taken (s).
 STAGED_POLL_S = 0.002
 STAGED_FAST_S = 0.5
+
+
+# --- the wire: ids and values as PARAM_* carry them (``p``: an offboard.params.ParamSpec) --------
+
+def encode(p, value: float) -> float:
+    """The float PARAM_VALUE / PARAM_SET carries for ``value``: itself (REAL32), or an INT32's
+    four bytes read as a float (bytewise encoding)."""
+    if p.type == INT32:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+def decode(p, wire: float, wire_type: int) -> float:
+    """The value a PARAM_SET's float field means for ``p`` (the sender's type ``wire_type``: an
+    INT32 sent bytewise is read back from its bytes; a REAL32 for an INT32 parameter is taken as
+    the number it holds, as some ground stations send it)."""
+    if p.type == INT32 and wire_type == INT32:
+        return float(struct.unpack("<i", struct.pack("<f", wire))[0])
+    return float(wire)
+
+
+def param_id(raw: Any) -> str:
+    """A PARAM_* message's param_id as text (pymavlink gives str or bytes, NUL-padded)."""
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).split("\x00", 1)[0]
 
 
 class Channel(Protocol):
