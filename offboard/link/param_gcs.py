@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -29,6 +30,9 @@ from .receive import RECV_ERRORS  # noqa: E402
 UNSIGNED_OK = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
                          mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ, mavlink.MAVLINK_MSG_ID_PARAM_SET})
 SIGNING_LINK_ID = 1         # ours to the vehicle is link 0
+# Datagrams a second parsed from the ground station (a list, a few reads and sets need tens).
+PARSE_RATE_HZ = 200.0
+PARSE_BURST = 50.0
 
 
 class GcsEndpoint:
@@ -50,6 +54,7 @@ class GcsEndpoint:
         if signing_key is not None:
             enable_signing(self._conn.mav, signing_key, SIGNING_LINK_ID, allow_unsigned=UNSIGNED_OK.__contains__)
         self._lock = threading.Lock()
+        self.dropped = 0                # datagrams beyond PARSE_RATE_HZ, read and not parsed
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="gcs-endpoint", daemon=True)
         server.add_channel(self)
@@ -63,24 +68,45 @@ class GcsEndpoint:
             mav.seq = (mav.seq + 1) % 256
 
     def _run(self) -> None:
+        """Read and hand over requests. Over UDP at most PARSE_RATE_HZ datagrams a second are
+        parsed (a token bucket, PARSE_BURST deep); the rest are read and dropped unparsed
+        (``dropped``): parsing is the dear part in Python (tens of µs a frame, with the GIL the
+        loop needs), so a flooding station costs the loop a recvfrom per datagram, no more."""
         conn = self._conn
+        udp = isinstance(conn, mavutil.mavudp)
+        tokens, t_last = PARSE_BURST, time.monotonic()
         while not self._stop.is_set():
             try:
-                msg = conn.recv_msg()
+                data = conn.recv()
             except RECV_ERRORS:
-                msg = None
-            if msg is None:
+                data = None
+            if not data:
                 try:
                     conn.select(0.05)
                 except (OSError, ValueError):
                     self._stop.wait(0.05)
                 continue
-            if msg.get_type() in PARAM_TYPES:
-                self.server.request(msg, self)
+            if udp:
+                now = time.monotonic()
+                tokens, t_last = min(PARSE_BURST, tokens + (now - t_last) * PARSE_RATE_HZ), now
+                if tokens < 1.0:
+                    self.dropped += 1
+                    continue
+                tokens -= 1.0
+            try:
+                msgs = conn.mav.parse_buffer(data) or []
+            except RECV_ERRORS:
+                continue
+            for msg in msgs:
+                if msg.get_type() in PARAM_TYPES:
+                    self.server.request(msg, self)
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)
+        if self.dropped:
+            self.server.on_event("param", f"{self.name}: {self.dropped} datagrams beyond {PARSE_RATE_HZ:g} a second "
+                                 "dropped unparsed")
         try:
             self._conn.close()
         except OSError:
