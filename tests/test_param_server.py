@@ -193,17 +193,24 @@ def test_list_read_and_set_over_gcs_while_flying(tmp_path):
     assert all(line in text for line in comments) and any("wrote OFB_MAXS_PHI" in e for e in events), events
 
 
-def test_mavproxy_lists_and_sets_through_sim_bridge_forwarding(tmp_path):
+@pytest.mark.parametrize("path", ["sim-bridge --forward", "--gcs"])
+def test_mavproxy_lists_and_sets_in_flight(tmp_path, path):
     cfg = hover_config(tmp_path)
     port, gport = free_udp_port(), free_udp_port()
-    sim = Sim(cfg, port, lockstep=False, log_path=tmp_path / "sim.log",
-              extra=("--mavlink", f"udpout:127.0.0.1:{gport}", "--forward"))
-    run = Run(cfg, port, tmp_path / "log")
+    if path == "--gcs":      # MAVProxy straight to offboard's own endpoint
+        sim = Sim(cfg, port, lockstep=False, log_path=tmp_path / "sim.log")
+        run = Run(cfg, port, tmp_path / "log", "--gcs", f"udpin:127.0.0.1:{gport}")
+        master = f"udpout:127.0.0.1:{gport}"
+    else:                    # through the vehicle, as a ground station reaches a companion
+        sim = Sim(cfg, port, lockstep=False, log_path=tmp_path / "sim.log",
+                  extra=("--mavlink", f"udpout:127.0.0.1:{gport}", "--forward"))
+        run = Run(cfg, port, tmp_path / "log")
+        master = f"udpin:127.0.0.1:{gport}"
     mp = None
     try:
         run.wait_phase("track")
         n = len(run_params(cfg))
-        mp = MavProxy(f"udpin:127.0.0.1:{gport}", 1, COMP, tmp_path)
+        mp = MavProxy(master, 1, COMP, tmp_path)
         assert mp.wait_for(f"Received {n} parameters", 60), mp.text()
         mark = len(mp.out)
         mp.send("param show OFB_MAXS_PHI")
