@@ -274,6 +274,21 @@ class Flight:
         self._track_max_m = 0.0
         self._figure_mark = (time.monotonic(), 0, math.nan)     # (when, steps then, loop_hz) for figures()
 
+    def envelope_refusal(self, fc: FlightConfig) -> str | None:
+        """Why the planned trajectory, or the vehicle as it is now, would be outside envelope
+        ``fc`` (None: inside, or nothing planned yet): a [flight] envelope set in flight must
+        hold the path flown and must not stop the flight the moment it is set."""
+        if self._home is None or self._track_path is None:
+            return None
+        why = trajectory_outside(fc, self._home, self._track_path)
+        s = self.link.latest()
+        if why is None and s is not None and self._phase in AIRBORNE:
+            st = s.state
+            why = check_envelope(fc, self._home, st.position_ned_m, st.velocity_ned_m_s, st.attitude_quat,
+                                 check_min_altitude=self._phase is Phase.TRACK)
+            why = f"the vehicle now: {why}" if why else None
+        return why
+
     def figures(self) -> dict[str, float]:
         """The running flight's figures, safe to call from another thread (the parameter
         server's): ``loop_hz`` (airborne steps a second since the last call, at least

@@ -1,5 +1,6 @@
 """The parameters `offboard run` serves over the MAVLink parameter protocol: ids, units, ranges,
-meanings, wire types; derived from the [controller] schema of :mod:`offboard.config`.
+meanings, wire types; derived from the [controller] schema of :mod:`offboard.config` and the
+[flight] envelope's (:class:`offboard.envelope.FlightConfig`).
 
 Each tunable parameter stands for one TOML key of the vehicle file (``source``): its kind and
 checks, hence its range, are that key's (:func:`offboard.config.key` metadata, the bounds its
@@ -23,13 +24,14 @@ from typing import Any
 from .config import (DESIGN_KINDS, INPUT_NAMES, INTEGRAL_NAMES, POLE_LOOPS, STATE_NAMES, Check, ControllerConfig,
                      LoopSpec, bounds, keys_of)
 from .controller import UNITS
+from .envelope import FlightConfig
 from .link.param_server import INT32, REAL32, TYPE_NAMES
 
 PREFIX = "OFB_"
 MAX_ID_LEN = 16
 
 # What each parameter group is (ParamSpec.group).
-DESIGN, LIMIT, FIGURE, ACTION = "design", "limit", "figure", "action"
+DESIGN, LIMIT, ENVELOPE, FIGURE, ACTION = "design", "limit", "envelope", "figure", "action"
 POLE_KINDS = ("poles",)
 LQR_KINDS = tuple(k for k in DESIGN_KINDS if k != "poles")
 
@@ -46,9 +48,12 @@ _PRETTY_UNITS = {"m": "m", "rad": "rad", "m_s": "m/s", "rad_s": "rad/s", "n": "N
 _INTEGRAL_UNITS = {"x": "m s", "y": "m s", "z": "m s", "psi": "rad s"}
 # Unit of a ControllerConfig attribute, from its name's suffix (the project's units-in-names rule).
 _SUFFIX_UNITS = (("_deg", "deg"), ("_dps", "deg/s"), ("_frac", "of max collective"), ("_rad_s", "rad/s"),
-                 ("_hz", "Hz"), ("_s", "s"))
+                 ("_m_s", "m/s"), ("_hz", "Hz"), ("_s", "s"))
 _LIMIT_IDS = {"max_tilt_deg": "TILT_MAX", "max_rate_dps": "RATE_MAX", "min_thrust_frac": "THR_MIN",
               "max_thrust_frac": "THR_MAX"}
+_ENVELOPE_IDS = {"max_tilt_deg": "ENV_TILT", "max_speed_m_s": "ENV_SPEED"}
+_ENVELOPE_WORDS = {"max_tilt_deg": "flight envelope: a tilt beyond this stops the flight (failsafe)",
+                   "max_speed_m_s": "flight envelope: a speed beyond this stops the flight (failsafe)"}
 _LIMIT_WORDS = {"max_tilt_deg": "largest tilt the controller commands",
                 "max_rate_dps": "largest body rate the controller commands",
                 "min_thrust_frac": "least collective thrust commanded in flight",
@@ -164,6 +169,16 @@ def _limit_params() -> list[ParamSpec]:
     return out
 
 
+def _envelope_params() -> list[ParamSpec]:
+    out = []
+    for f, k in keys_of(FlightConfig):
+        if f.name in _ENVELOPE_IDS:
+            out.append(_spec(f"{PREFIX}{_ENVELOPE_IDS[f.name]}", k.field.checks, unit=_unit_of(f.name),
+                             meaning=_ENVELOPE_WORDS[f.name], source=f"flight.{k.toml or f.name}", group=ENVELOPE,
+                             path=(f.name,)))
+    return out
+
+
 # Read-only figures of the running flight: id -> (unit, meaning, offboard.flight.Flight.figures key).
 FIGURES = {
     f"{PREFIX}LOOP_HZ": ("Hz", "control steps a second in flight, over the last second or more (read-only)",
@@ -184,7 +199,7 @@ def _other_params() -> list[ParamSpec]:
 
 def all_params() -> tuple[ParamSpec, ...]:
     """Every parameter any process may serve (each design kind's), in the served order."""
-    return tuple(_pole_params() + _bryson_params() + _limit_params() + _other_params())
+    return tuple(_pole_params() + _bryson_params() + _limit_params() + _envelope_params() + _other_params())
 
 
 def params_for(kind: str, states: tuple[str, ...], inputs: tuple[str, ...]) -> tuple[ParamSpec, ...]:

@@ -26,7 +26,7 @@ from .controller import Controller, StagedGains
 from .design import (DEFAULT_MAX_INTEGRAL, DEFAULT_MAX_STATE, DEFAULT_POLES, Design, closed_loop_problems, design,
                      default_max_input)
 from .gains_file import atomic_write_text, write_gains
-from .params import ACTION, DESIGN, FIGURE, FIGURES, LIMIT, ParamSpec, params_for
+from .params import ACTION, DESIGN, ENVELOPE, FIGURE, FIGURES, LIMIT, ParamSpec, params_for
 
 
 @dataclass(frozen=True)
@@ -48,8 +48,16 @@ class LiveParams:
     Thread-safe: one set or save at a time."""
 
     def __init__(self, cfg: Config, controller: Controller,
-                 figures: Callable[[], Mapping[str, float]] | None = None):
+                 figures: Callable[[], Mapping[str, float]] | None = None, flight_config=None,
+                 on_flight_config: Callable[[object], str | None] | None = None):
         self.cfg = cfg
+        # The [flight] table in force (offboard.envelope.FlightConfig) and where a new one goes:
+        # on_flight_config(fc) puts it in force, or says why not (the planned path would leave it).
+        if flight_config is None:
+            from .envelope import FlightConfig
+            flight_config = FlightConfig.from_config(cfg)
+        self.fc = flight_config
+        self.on_flight_config = on_flight_config or (lambda fc: None)
         self.controller = controller
         self.kind = controller.design.kind
         self.ccfg = controller.ccfg
@@ -70,6 +78,8 @@ class LiveParams:
             return float(self.figures().get(FIGURES[p.id][2], math.nan))
         if p.group == ACTION:
             return 0.0
+        if p.group == ENVELOPE:
+            return float(getattr(self.fc, p.path[0]))
         return float(_lookup(p, self.design, self.ccfg, self.cfg))
 
     # --- setting --------------------------------------------------------------------------------
@@ -92,6 +102,14 @@ class LiveParams:
                     except (OSError, ConfigError) as e:
                         return SetResult(False, 0.0, f"save failed: {e}")
                 return SetResult(True, value)
+            if p.group == ENVELOPE:
+                fc = dataclasses.replace(self.fc, **{p.path[0]: float(value)})
+                why = self.on_flight_config(fc)
+                if why:
+                    return SetResult(False, self.value(i), f"{pid}={value:g} refused: {why}")
+                self.fc = fc
+                self.changed.add(pid)
+                return SetResult(True, self.value(i))
             t0 = time.perf_counter()
             ccfg = _with(self.ccfg, p, value)
             try:
@@ -127,8 +145,10 @@ class LiveParams:
         controller = doc.setdefault("controller", tomlkit.table())
         for pid in sorted(self.changed):
             p = self.table[self.index[pid]]
-            v = float(_lookup(p, self.design, self.ccfg, self.cfg))
-            if p.path[0] == "poles":
+            v = self.value(self.index[pid])
+            if p.group == ENVELOPE:
+                doc.setdefault("flight", tomlkit.table())[p.source.split(".")[-1]] = v
+            elif p.path[0] == "poles":
                 loop = p.path[1]
                 spec = self.ccfg.poles[loop]
                 poles = controller.setdefault("poles", tomlkit.table())

@@ -127,8 +127,19 @@ class Gcs:
         m = self.reply(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == pid)
         return m, time.monotonic() - t0
 
-    def text(self, contains: str):
-        return self.reply(lambda m: m.get_type() == "STATUSTEXT" and contains in m.text)
+    def text(self, contains: str, timeout_s: float = 5.0) -> str | None:
+        """The STATUSTEXT from component 191 holding ``contains``, its chunks (MAVLink 2 id,
+        chunk_seq: a text longer than 50 characters) put together."""
+        chunks: dict[int, list[str]] = {}
+
+        def whole(m) -> bool:
+            if m.get_type() != "STATUSTEXT":
+                return False
+            chunks.setdefault(m.id, []).append(m.text)
+            return contains in "".join(chunks[m.id])
+
+        m = self.reply(whole, timeout_s)
+        return "".join(chunks[m.id]) if m is not None else None
 
     def close(self) -> None:
         self.conn.close()
@@ -176,6 +187,12 @@ def test_list_read_and_set_over_gcs_while_flying(tmp_path):
         assert gcs.text("unstable at") is not None
         m, _ = gcs.set(sysid, "OFB_LOOP_HZ", 1.0)
         assert gcs.text("read-only") is not None
+        # the envelope: what the vehicle already exceeds is refused, the rest is in force at once
+        m, _ = gcs.set(sysid, "OFB_ENV_SPEED", 1e-4)
+        assert m is not None and m.param_value == pytest.approx(names["OFB_ENV_SPEED"].param_value)
+        assert gcs.text("the vehicle now: speed") is not None
+        m, _ = gcs.set(sysid, "OFB_ENV_SPEED", 4.0)
+        assert m is not None and m.param_value == pytest.approx(4.0)
         assert until(lambda: any("in force" in e for e in run.events()), 10.0), run.events()
     finally:
         gcs.close()
@@ -190,7 +207,7 @@ def test_list_read_and_set_over_gcs_while_flying(tmp_path):
     from offboard.config import load_config
     assert load_config(cfg).controller.max_state["phi"] == pytest.approx(0.25)
     text = cfg.read_text()
-    assert all(line in text for line in comments) and any("wrote OFB_MAXS_PHI" in e for e in events), events
+    assert all(line in text for line in comments) and any("wrote" in e and "OFB_MAXS_PHI" in e for e in events), events
 
 
 @pytest.mark.parametrize("path", ["sim-bridge --forward", "--gcs"])

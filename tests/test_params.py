@@ -14,6 +14,7 @@ import pytest
 from offboard.cli import main
 from offboard.config import ControllerConfig, LoopSpec, keys_of, load_config
 from offboard.controller import Controller
+from offboard.envelope import FlightConfig
 from offboard.design import DEFAULT_POLES, closed_loop_problems, design
 from offboard.frames import euler_to_quat
 from offboard.gains_file import load_or_design, write_gains
@@ -240,3 +241,22 @@ def test_a_busy_gcs_port_is_one_line(tmp_path, capsys):
     assert code == 2
     lines = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
     assert lines == [f"offboard: error: --gcs: cannot open 'udpin:127.0.0.1:{busy}': [Errno 98] Address already in use"]
+
+
+def test_the_envelope_is_set_through_its_owner_and_saved(tmp_path):
+    path = copy_config(tmp_path)
+    live = live_for(path, "rates")
+    asked = []
+
+    def apply(fc):
+        asked.append(fc)
+        return "the planned figure8 would leave it" if fc.max_speed_m_s < 1.0 else None
+
+    live.on_flight_config = apply
+    assert live.value(live.index["OFB_ENV_TILT"]) == live.fc.max_tilt_deg
+    r = live.set("OFB_ENV_SPEED", 0.5)
+    assert not r.ok and "would leave it" in r.why and live.fc.max_speed_m_s != 0.5
+    assert live.set("OFB_ENV_SPEED", 4.0).ok and asked[-1].max_speed_m_s == 4.0 and live.fc is asked[-1]
+    assert not live.set("OFB_ENV_TILT", 95.0).ok                        # the file's own range
+    live.save()
+    assert FlightConfig.from_config(load_config(path)).max_speed_m_s == 4.0

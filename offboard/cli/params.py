@@ -47,7 +47,7 @@ def main(args) -> int:
         cfg = load_config(args.config)
         mode = args.mode or FlightConfig.from_config(cfg).mode
         d = load_or_design(cfg, pick_design_kind(cfg, mode))
-        live = LiveParams(cfg, Controller(d, cfg.vehicle, cfg.controller, mode))
+        live = LiveParams(cfg, Controller(d, cfg.vehicle, cfg.controller, mode), flight_config=FlightConfig.from_config(cfg))
         rows = []
         for i, p in enumerate(live.table):
             row = p.as_dict()

@@ -378,7 +378,20 @@ def _serve_params(setup: FlightSetup, link, gcs: str | None, key: bytes | None, 
         f = flight()
         return f.figures() if f is not None else {}
 
-    live = LiveParams(setup.cfg, setup.controller, figures)
+    def flight_config(fc) -> str | None:
+        """A [flight] envelope set in flight: for the flight flying now (its path must stay
+        inside) and those after a reconnect. The loop reads ``Flight.fc`` each step; one
+        attribute rebinding is the swap."""
+        f = flight()
+        why = f.envelope_refusal(fc) if f is not None else None
+        if why:
+            return why
+        setup.fc = fc
+        if f is not None:
+            f.fc = fc
+        return None
+
+    live = LiveParams(setup.cfg, setup.controller, figures, setup.fc, flight_config)
     server = ParamServer(live, lambda: link.transport.target_system, on_event=say)
     server.attach(link.transport)
     served = ServedParams(live, server)

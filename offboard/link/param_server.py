@@ -280,8 +280,8 @@ class ParamServer:
             return
         timing = {"id": pid, "ok": True, "answer_ms": (t_answer - t_rx) * 1e3, "design_ms": r.design_s * 1e3}
         self.set_timings.append(timing)
-        said = (f"{pid} = {r.value:g} set on {ch.name} (answered {timing['answer_ms']:.0f} ms after the request, "
-                f"designed and checked in {timing['design_ms']:.0f} ms)")
+        said = f"{pid} = {r.value:g} set on {ch.name} (answered {timing['answer_ms']:.0f} ms after the request" + (
+            f", designed and checked in {timing['design_ms']:.0f} ms)" if r.staged is not None else ")")
         if r.staged is None:
             self.on_event("param", said)
         else:
