@@ -431,8 +431,9 @@ def _warnings(loops: Mapping[str, LoopReport], rate_hz: float, ctrb: Controllabi
 # --- the designs -----------------------------------------------------------------------------------
 
 
-def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig) -> Design:
-    """Seed 001: second-order loops from (zeta, wn); four-state blocks from two pairs."""
+def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig, analyse: bool = True) -> Design:
+    """Seed 001: second-order loops from (zeta, wn); four-state blocks from two pairs.
+    ``analyse=False``: no per-loop analysis (``loops`` empty; see :func:`design`)."""
     m = design_model(vehicle, ccfg, "poles")
     A, B = m.A, m.B
     spec = {name: ccfg.poles.get(name, DEFAULT_POLES[name]) for name in DEFAULT_POLES}
@@ -448,6 +449,9 @@ def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig) -> Design:
         j = WRENCH_ORDER.index(inp)
         poles = np.concatenate([second_order_poles(spec[p].zeta, spec[p].wn_rad_s) for p in pairs])
         K[j, idx] = place(A[np.ix_(idx, idx)], B[idx, j:j + 1], poles)[0]
+    spec_out = {"poles": {k: {"zeta": v.zeta, "wn": v.wn_rad_s} for k, v in spec.items()}}
+    if not analyse:
+        return _finish(m, vehicle, ccfg, K, spec_out, {})
     loops = _loops("poles", STATE_ORDER, WRENCH_ORDER, A, B, K, None)
     # The roll and pitch entries report the attitude loop designed alone (seed 001's example);
     # inside the four-state block the same pair is kept and the position pair added.
@@ -459,8 +463,7 @@ def design_poles(vehicle: VehicleParams, ccfg: ControllerConfig) -> Design:
         Kfull = np.zeros_like(K)
         Kfull[j, idx] = Kb[0]
         loops[name] = analyse_loop(name, states, inp, STATE_ORDER, WRENCH_ORDER, A, B, Kfull, None)
-    return _finish(m, vehicle, ccfg, K, {"poles": {k: {"zeta": v.zeta, "wn": v.wn_rad_s} for k, v in spec.items()}},
-                   loops)
+    return _finish(m, vehicle, ccfg, K, spec_out, loops)
 
 
 def _lqr_weights(states, inputs, vehicle, ccfg, integral=False):
@@ -477,7 +480,7 @@ def _lqr_weights(states, inputs, vehicle, ccfg, integral=False):
     return Q, R, spec
 
 
-def design_lqr(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str = "lqr") -> Design:
+def design_lqr(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str = "lqr", analyse: bool = True) -> Design:
     """LQR on the kind's model (:func:`design_model`): continuous (``lqr``, ``rates``,
     ``attitude``), zero-order hold at the loop rate (``dlqr``), or with integral action (``lqi``,
     and ``rates``/``attitude`` with ``integral = true``) by python-control's
@@ -493,7 +496,7 @@ def design_lqr(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str = "lqr"
         K = control.lqr(m.A, m.B, Q, R)[0]
     if integral and kind != "lqi":
         spec = {**spec, "integral": True}
-    return _finish(m, vehicle, ccfg, _clean(K), spec)
+    return _finish(m, vehicle, ccfg, _clean(K), spec, None if analyse else {})
 
 
 def _clean(K: np.ndarray) -> np.ndarray:
@@ -522,14 +525,17 @@ def _finish(m: LinearModel, vehicle: VehicleParams, ccfg: ControllerConfig, K: n
                   warnings=tuple(_warnings(loops, ccfg.rate_hz, ctrb)))
 
 
-def design(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str | None = None) -> Design:
-    """Design the controller of kind ``kind`` (default: the config's)."""
+def design(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str | None = None,
+           analyse: bool = True) -> Design:
+    """Design the controller of kind ``kind`` (default: the config's). ``analyse=False`` skips
+    the per-loop analysis (step metrics, ``loops`` empty, no per-loop warnings): most of a
+    design's time, and not needed to fly it (a design set in flight)."""
     kind = kind or ccfg.design
     if kind not in DESIGN_KINDS:
         raise ValueError(f"unknown design kind {kind!r} (one of {', '.join(DESIGN_KINDS)})")
     if kind == "poles":
-        return design_poles(vehicle, ccfg)
-    return design_lqr(vehicle, ccfg, kind)
+        return design_poles(vehicle, ccfg, analyse)
+    return design_lqr(vehicle, ccfg, kind, analyse)
 
 
 def design_from_gains(vehicle: VehicleParams, ccfg: ControllerConfig, kind: str, K: np.ndarray,
@@ -571,3 +577,130 @@ def modal_sum(m: ModalResponse) -> np.ndarray:
     """The modal form evaluated on m.t_s (real part; imaginary parts cancel in conjugate pairs)."""
     terms = m.eigenvectors[:, :, None] * (m.coefficients[:, None] * np.exp(np.outer(m.eigenvalues, m.t_s)))[None]
     return terms.sum(axis=1).real
+
+
+# --- the checks a design must pass to be flown in place of another (offboard.params_tuner) -------
+
+# Least phase margin (deg) at each input, the loop broken there with the others closed, after the
+# phase a delay of DELAY_PERIODS loop periods takes at the crossover: the sample-and-hold (half a
+# period) and the state's age at the step (about half a period). LQR guarantees 60 deg in
+# continuous time; 30 deg left is the usual floor for a flown loop.
+MIN_PHASE_MARGIN_DEG = 30.0
+DELAY_PERIODS = 1.0
+MARGIN_GRID = 120
+MARGIN_BISECTIONS = 12
+
+
+@dataclass(frozen=True)
+class InputMargin:
+    """The loop broken at one input (others closed): gain margin (ratio, inf when the phase never
+    crosses -180 deg), phase margin (deg) with and without the loop's delay, crossover (rad/s)."""
+
+    input: str
+    gain_margin: float
+    phase_margin_deg: float
+    phase_margin_delayed_deg: float
+    crossover_rad_s: float
+
+
+def input_margins(d: Design) -> tuple[InputMargin, ...]:
+    """Loop-at-a-time margins of ``d`` at each input, on the continuous model (a discrete design:
+    the same K on the continuous model it samples). The loop broken at input j, the others
+    closed, is L(s) = K_j (sI - A + B_o K_o)^-1 B_j; its frequency response on a log grid
+    (MARGIN_GRID points, one batched solve), each gain crossover then found by bisection: a
+    design set in flight is checked in a few milliseconds, where python-control's
+    stability_margins took 15-20 (the same figures to 0.1 deg)."""
+    A, B = _continuous_model(d)
+    K = np.asarray(d.K, dtype=float)
+    n = A.shape[0]
+    delay_s = DELAY_PERIODS / d.rate_hz
+    top = max(10.0 * float(np.max(np.abs(np.linalg.eigvals(A - B @ K)))), math.pi * d.rate_hz)
+    w = np.logspace(-3.0, math.log10(top), MARGIN_GRID)
+    jw = (1j * w)[:, None, None] * np.eye(n)[None]
+    out = []
+    for j, name in enumerate(d.input_order):
+        if not np.any(K[j]):
+            continue
+        others = [i for i in range(B.shape[1]) if i != j]
+        A_j = A - B[:, others] @ K[others, :]
+        b, k_row = B[:, j], K[j]
+
+        def loop(w_rad_s: float) -> complex:
+            return complex(k_row @ np.linalg.solve(1j * w_rad_s * np.eye(n) - A_j, b))
+
+        x = np.linalg.solve(jw - A_j[None], np.broadcast_to(b[:, None], (len(w), n, 1)))
+        L = (k_row[None, None, :] @ x)[:, 0, 0]
+        mag, phase = np.abs(L), np.unwrap(np.angle(L))
+        pm, pm_delayed, wc = math.inf, math.inf, 0.0
+        for k in np.nonzero((mag[:-1] >= 1.0) & (mag[1:] < 1.0) | (mag[:-1] < 1.0) & (mag[1:] >= 1.0))[0]:
+            lo, hi = math.log(w[k]), math.log(w[k + 1])
+            rising = mag[k + 1] > mag[k]
+            for _ in range(MARGIN_BISECTIONS):      # |L| = 1 in [w_k, w_k+1]
+                mid = 0.5 * (lo + hi)
+                if (abs(loop(math.exp(mid))) < 1.0) != rising:
+                    hi = mid
+                else:
+                    lo = mid
+            w_c = math.exp(0.5 * (lo + hi))
+            ph = float(phase[k] + (np.angle(loop(w_c)) - phase[k] + math.pi) % (2 * math.pi) - math.pi)
+            m = (math.degrees(ph) + 180.0 + 180.0) % 360.0 - 180.0
+            m_d = m - math.degrees(w_c * delay_s)
+            if m_d < pm_delayed:
+                pm, pm_delayed, wc = m, m_d, w_c
+        gm = math.inf
+        for k in np.nonzero(np.diff(np.floor((phase + math.pi) / (2 * math.pi))) != 0)[0]:
+            if mag[k] > 0:
+                gm = min(gm, 1.0 / float(mag[k]))
+        out.append(InputMargin(name, gm, pm, pm_delayed, wc))
+    return tuple(out)
+
+
+def _continuous_model(d: Design) -> tuple[np.ndarray, np.ndarray]:
+    if not d.discrete:
+        return d.A, d.B
+    # ZOH inverse: A = logm(Ad) / dt, B from the integral of e^{A t}; done through the
+    # augmented-matrix logarithm, which holds for the small dt of a loop rate.
+    from scipy.linalg import logm
+    n, m = d.B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = d.A, d.B
+    M[n:, n:] = np.eye(m)
+    L = np.real(logm(M)) / d.dt_s
+    return L[:n, :n], L[:n, n:]
+
+
+def closed_loop_problems(d: Design) -> list[str]:
+    """Why ``d`` must not be flown (empty: it may): not controllable, a closed-loop pole that does
+    not decay (continuous, and sampled at the loop rate with a zero-order hold), a mode too fast
+    for the loop rate, a phase margin below :data:`MIN_PHASE_MARGIN_DEG` once the loop's delay
+    is taken."""
+    out = []
+    if not d.controllability.controllable:
+        out.append(d.controllability.describe())
+    A, B = _continuous_model(d)
+    K = np.asarray(d.K, dtype=float)
+    poles = np.linalg.eigvals(A - B @ K)
+    if np.any(poles.real >= 0):
+        worst = poles[np.argmax(poles.real)]
+        out.append(f"unstable: closed-loop pole {worst.real:.3g}{worst.imag:+.3g}j rad/s")
+    dt = 1.0 / d.rate_hz
+    if d.discrete:
+        Ad, Bd = d.A, d.B
+    else:
+        sysd = control.c2d(control.ss(A, B, np.eye(len(A)), 0), dt, method="zoh")
+        Ad, Bd = np.asarray(sysd.A), np.asarray(sysd.B)
+    rho = float(np.max(np.abs(np.linalg.eigvals(Ad - Bd @ K))))
+    if rho >= 1.0:
+        out.append(f"unstable at {d.rate_hz:g} Hz: sampled closed loop has |z| = {rho:.3f} >= 1")
+    # As _warnings says of a loop, on the whole closed loop (its modes are the loops').
+    w_max = MAX_POLE_FRACTION_OF_SAMPLE * 2 * math.pi * d.rate_hz
+    fastest = float(np.max(np.abs(poles)))
+    if fastest > w_max:
+        out.append(f"too fast for the loop rate: a closed-loop mode at {fastest:.1f} rad/s > "
+                   f"{MAX_POLE_FRACTION_OF_SAMPLE:g} x 2 pi x {d.rate_hz:g} Hz = {w_max:.1f} rad/s")
+    if not out:
+        for m in input_margins(d):
+            if m.phase_margin_delayed_deg < MIN_PHASE_MARGIN_DEG:
+                out.append(f"phase margin at {m.input} {m.phase_margin_delayed_deg:.0f} deg with the "
+                           f"loop delay (< {MIN_PHASE_MARGIN_DEG:g})")
+    return out

@@ -105,6 +105,8 @@ LANDED_STATE_ON_GROUND = 1
 # DO_SET_MODE OFFBOARD attempts: on a link losing 20 % each way one attempt gets through with its
 # ACK 64 % of the time; five leave a 0.03 % chance the command never arrived.
 OFFBOARD_RETRIES = 5
+# Flight.figures: the loop rate over at least this window (s).
+FIGURE_WINDOW_S = 1.0
 OFFBOARD_RESENDS = 2           # times OFFBOARD is asked again when no HEARTBEAT confirms it
 
 
@@ -299,6 +301,39 @@ class Flight:
         self._track_max_m = 0.0
         self._last_tv = 0.0                       # vehicle s of the last state stepped
         self._failsafe_thread: threading.Thread | None = None   # a stepped flight's failsafe (begin/step)
+        self._figure_mark = (time.monotonic(), 0, math.nan)     # (when, steps then, loop_hz) for figures()
+
+    def envelope_refusal(self, fc: FlightConfig) -> str | None:
+        """Why the planned trajectory, or the vehicle as it is now, would be outside envelope
+        ``fc`` (None: inside, or nothing planned yet): a [flight] envelope set in flight must
+        hold the path flown and must not stop the flight the moment it is set."""
+        if self._home is None or self._track_path is None:
+            return None
+        why = trajectory_outside(fc, self._home, self._track_path)
+        s = self.link.latest()
+        if why is None and s is not None and self._phase in AIRBORNE:
+            st = s.state
+            why = check_envelope(fc, self._home, st.position_ned_m, st.velocity_ned_m_s, st.attitude_quat,
+                                 check_min_altitude=self._phase is Phase.TRACK)
+            why = f"the vehicle now: {why}" if why else None
+        return why
+
+    def figures(self) -> dict[str, float]:
+        """The running flight's figures, safe to call from another thread (the parameter
+        server's): ``loop_hz`` (airborne steps a second since the last call, at least
+        FIGURE_WINDOW_S ago), ``latency_ms_p99`` (state to setpoint, the last
+        offboard.loop.RECENT_SAMPLES airborne steps),
+        ``track_rms_m`` (position error in TRACK so far). NaN where there is none yet."""
+        now, steps = time.monotonic(), self.stats.steps
+        t0, n0, hz = self._figure_mark
+        if now - t0 >= FIGURE_WINDOW_S:
+            hz = (steps - n0) / (now - t0)
+            self._figure_mark = (now, steps, hz)
+        recent = self.stats.recent_latency_s()              # a copy: the loop writes the original
+        p99 = float(np.percentile(np.frombuffer(recent, dtype=float), 99)) * 1e3 if len(recent) else math.nan
+        n = self._track_n
+        rms = math.sqrt(self._track_sq_err_m2 / n) if n else math.nan
+        return {"loop_hz": hz, "latency_ms_p99": p99, "track_rms_m": rms}
 
     @property
     def finished(self) -> bool:

@@ -136,3 +136,18 @@ def test_swarm_scale_smoke(tmp_path):
         for v in r["per_vehicle"]:
             assert v["answered"] > 0 and 0 <= v["deadline_misses"] <= v["states"]
     assert 0 <= doc["swarm_most_vehicles_without_misses"] <= 2
+
+
+def test_params_sync_smoke(tmp_path):
+    # offboard's parameter service beside PX4's own, on PX4 SITL (skips without it, as px4_sitl does)
+    from offboard.pytest_plugin import _require
+    from offboard.sitl import PX4
+    _require(PX4)
+    doc = smoke("params_sync", tmp_path)
+    assert doc["smoke"] is True
+    for who in ("offboard", "px4"):
+        r = doc[who]
+        assert r["params"] > 0 and r["list_s"]["n"] == 2 and r["set_ms"]["n"] == 4
+        assert 0 < r["list_s"]["min"] <= r["list_s"]["max"] and finite_positive(r["set_ms"]["p50"])
+    assert doc["offboard"]["in_force_ms"]["n"] >= 1
+    assert finite_positive(doc["latency_p99_ms"]["quiet"]) and finite_positive(doc["latency_p99_ms"]["flood"])

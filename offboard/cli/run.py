@@ -131,6 +131,13 @@ def register(subparsers) -> None:
                      help="sign and verify MAVLink 2 with the key in FILE (mode 0600; see below)")
     sig.add_argument("--signing", action="store_true",
                      help="the same with the key from $MAVLINK_SIGNING_KEY (64 hex digits)")
+    p.add_argument("--gcs", metavar="URL",
+                   help="also serve the controller's parameters (MAVLink parameter protocol, component 191) to "
+                   "a ground station on this pymavlink connection string, e.g. udpin:0.0.0.0:14551 "
+                   "(they are served on the vehicle link anyway, for a station the flight stack forwards)")
+    p.add_argument("--save-params-on-exit", action="store_true",
+                   help="write the parameters set in flight to the vehicle file when the run ends "
+                   "(atomically, comments kept; OFB_SAVE = 1 does it at once)")
     p.add_argument("--reconnect", type=int, default=0, metavar="N",
                    help="fly again after a broken link, up to N times (default 0: exit instead)")
     p.add_argument("--reconnect-wait-s", type=float, default=60.0, metavar="S",
@@ -266,10 +273,14 @@ def default_log_dir(root: str | Path = "logs") -> Path:
 
 def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_state: bool,
         link_kwargs: dict | None = None, echo=None, install_signals: bool = True,
-        reconnect: int = 0, reconnect_wait_s: float = 60.0):
+        reconnect: int = 0, reconnect_wait_s: float = 60.0, gcs: str | None = None,
+        save_params_on_exit: bool = False):
     """Open the log and the link (:class:`offboard.rig.Rig`), fly (again after a broken link, up
     to ``reconnect`` times), close both; returns the FlightResult. ``link_kwargs`` may hold
-    ``signing_key`` (bytes) and ``vehicle_address`` ((host, port))."""
+    ``signing_key`` (bytes) and ``vehicle_address`` ((host, port)). The controller's parameters
+    are served over MAVLink meanwhile (offboard.link.param_server), on the vehicle link and on
+    ``gcs`` (a pymavlink connection string) when given; ``save_params_on_exit`` writes what was
+    set to the file."""
     from ..flight import ExitReason, Interrupt
     from ..reconnect import Session
     from ..rig import Rig
@@ -278,8 +289,12 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
     check_connect(connect, link_kwargs.get("baud", 57600), link_kwargs.get("vehicle_address"))
     rig = Rig(setup, connect, backend, log_dir, sync_state, link_kwargs, echo=echo)
     result = None
+    params = None
+    session = None
     try:
         link = rig.open()
+        params = _serve_params(setup, link, gcs, link_kwargs.pop("signing_key", None), rig.say,
+                               lambda: session.flight if session is not None else None)
         session = Session(link, rig.make_flight, reconnect, reconnect_wait_s, rig.say)
         old = {}
         if install_signals:
@@ -298,9 +313,68 @@ def fly(setup: FlightSetup, connect: str, backend: str, log_dir: Path, sync_stat
         finally:
             for sig, h in old.items():
                 signal.signal(sig, h)
+        if save_params_on_exit:
+            try:
+                rig.say("param", f"--save-params-on-exit: {params.live.save()}")
+            except (OSError, ConfigError) as e:
+                rig.say("warning", f"--save-params-on-exit: not saved: {e}")
         return result
     finally:
+        if params is not None:
+            params.close()
         rig.close(result)
+
+
+@dataclasses.dataclass
+class ServedParams:
+    """The parameter server of one `offboard run` and what feeds it."""
+
+    live: object                    # offboard.params_tuner.LiveParams
+    server: object                  # offboard.link.param_server.ParamServer
+    gcs: object | None = None       # offboard.link.param_gcs.GcsEndpoint
+
+    def close(self) -> None:
+        if self.gcs is not None:
+            self.gcs.close()
+        self.server.close()
+
+
+def _serve_params(setup: FlightSetup, link, gcs: str | None, key: bytes | None, say, flight) -> ServedParams:
+    """Serve the controller's parameters on ``link`` (and on ``gcs``); ``flight()`` is the flight
+    flying now (None before the first), for the read-only figures."""
+    from ..link.param_gcs import GcsEndpoint
+    from ..link.param_server import ParamServer
+    from ..params_tuner import LiveParams
+
+    def figures() -> dict:
+        f = flight()
+        return f.figures() if f is not None else {}
+
+    def flight_config(fc) -> str | None:
+        """A [flight] envelope set in flight: for the flight flying now (its path must stay
+        inside) and those after a reconnect. The loop reads ``Flight.fc`` each step; one
+        attribute rebinding is the swap."""
+        f = flight()
+        why = f.envelope_refusal(fc) if f is not None else None
+        if why:
+            return why
+        setup.fc = fc
+        if f is not None:
+            f.fc = fc
+        return None
+
+    live = LiveParams(setup.cfg, setup.controller, figures, setup.fc, flight_config)
+    server = ParamServer(live, lambda: link.transport.target_system, on_event=say)
+    server.attach(link.transport)
+    served = ServedParams(live, server)
+    if gcs:
+        from ..link import LinkError
+        try:
+            served.gcs = GcsEndpoint(gcs, server, signing_key=key)
+        except LinkError as e:
+            raise ConfigError("--gcs", "", str(e).removeprefix("--gcs: ")) from None
+    server.start()
+    return served
 
 
 def signing_key_from_args(args) -> bytes | None:
@@ -336,8 +410,15 @@ def main(args) -> int:
         link_kwargs["signing_key"] = key
         print(f"offboard: signing on, key fingerprint {key_fingerprint(key)}", file=sys.stderr)
         del key
+    if args.gcs:
+        from ..connection import ConnectionStringError, parse_connection
+        try:
+            parse_connection(args.gcs)
+        except ConnectionStringError as e:
+            raise ConfigError("--gcs", "", str(e)) from None
     result = fly(setup, args.connect, args.link, log_dir, args.sync == "state", link_kwargs,
-                 reconnect=args.reconnect, reconnect_wait_s=args.reconnect_wait_s)
+                 reconnect=args.reconnect, reconnect_wait_s=args.reconnect_wait_s, gcs=args.gcs,
+                 save_params_on_exit=args.save_params_on_exit)
     if args.json:
         out = result.as_dict()
         out["log_dir"] = str(log_dir)
