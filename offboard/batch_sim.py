@@ -266,76 +266,84 @@ def _rk4_kernel(x, rotors, cmd, gust, h, m_inv, g, ix, iy, iz, cx, cy, cz, kl, k
                 nx, ny, nz, A, alpha, wind, steps):  # pragma: no cover - compiled
     """``steps`` physics steps of every trial in place (gusts held): sim_bridge's Plant.step
     per trial, on local floats."""
-    nt = x.shape[1]
+    for i in range(x.shape[1]):
+        _rk4_trial(x, rotors, cmd, gust, i, h, m_inv, g, ix, iy, iz, cx, cy, cz, kl, kq, kr, fx0, fy0, fzx,
+                   nx, ny, nz, A, alpha, wind, steps)
+
+
+def _rk4_trial(x, rotors, cmd, gust, i, h, m_inv, g, ix, iy, iz, cx, cy, cz, kl, kq, kr, fx0, fy0, fzx,
+               nx, ny, nz, A, alpha, wind, steps):  # pragma: no cover - compiled
+    """``steps`` physics steps of trial ``i`` (column i of every array) in place, gusts held: the
+    one copy of the plant's arithmetic the compiled kernels share."""
     nr = rotors.shape[0]
     h2 = 0.5 * h
     h6 = h / 6.0
-    for i in range(nt):
-        wn = wind[0, i] + gust[0, i]
-        we = wind[1, i] + gust[1, i]
-        wd = wind[2, i] + gust[2, i]
-        pn, pe, pd = x[0, i], x[1, i], x[2, i]
-        vn, ve, vd = x[3, i], x[4, i], x[5, i]
-        qw, qx, qy, qz = x[6, i], x[7, i], x[8, i], x[9, i]
-        p, q, r = x[10, i], x[11, i], x[12, i]
-        c = (fx0[i], fy0[i], 0.0, wn, we, wd, kl[i], kq[i], kr[i], m_inv[i], g)
-        for _ in range(steps):
-            T = Mx = My = Mz = 0.0
-            for j in range(nr):
-                u = rotors[j, i] + alpha[i] * (cmd[j, i] - rotors[j, i])
-                rotors[j, i] = u
-                if j == 0:
-                    T, Mx, My, Mz = A[0, 0, i] * u, A[1, 0, i] * u, A[2, 0, i] * u, A[3, 0, i] * u
-                else:
-                    T += A[0, j, i] * u
-                    Mx += A[1, j, i] * u
-                    My += A[2, j, i] * u
-                    Mz += A[3, j, i] * u
-            fz = fzx[i] - T
-            Lx, Ly, Lz = Mx + nx[i], My + ny[i], Mz + nz[i]
-            a1 = _deriv1(vn, ve, vd, qw, qx, qy, qz, p, q, r, c[0], c[1], fz, c[3], c[4], c[5], c[6], c[7],
-                         c[8], c[9], c[10], Lx, Ly, Lz, ix[i], iy[i], iz[i], cx[i], cy[i], cz[i])
-            a2 = _deriv1(vn + h2 * a1[0], ve + h2 * a1[1], vd + h2 * a1[2], qw + h2 * a1[3], qx + h2 * a1[4],
-                         qy + h2 * a1[5], qz + h2 * a1[6], p + h2 * a1[7], q + h2 * a1[8], r + h2 * a1[9],
-                         c[0], c[1], fz, c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], Lx, Ly, Lz,
-                         ix[i], iy[i], iz[i], cx[i], cy[i], cz[i])
-            a3 = _deriv1(vn + h2 * a2[0], ve + h2 * a2[1], vd + h2 * a2[2], qw + h2 * a2[3], qx + h2 * a2[4],
-                         qy + h2 * a2[5], qz + h2 * a2[6], p + h2 * a2[7], q + h2 * a2[8], r + h2 * a2[9],
-                         c[0], c[1], fz, c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], Lx, Ly, Lz,
-                         ix[i], iy[i], iz[i], cx[i], cy[i], cz[i])
-            a4 = _deriv1(vn + h * a3[0], ve + h * a3[1], vd + h * a3[2], qw + h * a3[3], qx + h * a3[4],
-                         qy + h * a3[5], qz + h * a3[6], p + h * a3[7], q + h * a3[8], r + h * a3[9],
-                         c[0], c[1], fz, c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], Lx, Ly, Lz,
-                         ix[i], iy[i], iz[i], cx[i], cy[i], cz[i])
-            pn += h6 * (vn + 2.0 * (vn + h2 * a1[0]) + 2.0 * (vn + h2 * a2[0]) + (vn + h * a3[0]))
-            pe += h6 * (ve + 2.0 * (ve + h2 * a1[1]) + 2.0 * (ve + h2 * a2[1]) + (ve + h * a3[1]))
-            pd += h6 * (vd + 2.0 * (vd + h2 * a1[2]) + 2.0 * (vd + h2 * a2[2]) + (vd + h * a3[2]))
-            vn = vn + h6 * (a1[0] + 2.0 * (a2[0] + a3[0]) + a4[0])
-            ve = ve + h6 * (a1[1] + 2.0 * (a2[1] + a3[1]) + a4[1])
-            vd = vd + h6 * (a1[2] + 2.0 * (a2[2] + a3[2]) + a4[2])
-            qw += h6 * (a1[3] + 2.0 * (a2[3] + a3[3]) + a4[3])
-            qx += h6 * (a1[4] + 2.0 * (a2[4] + a3[4]) + a4[4])
-            qy += h6 * (a1[5] + 2.0 * (a2[5] + a3[5]) + a4[5])
-            qz += h6 * (a1[6] + 2.0 * (a2[6] + a3[6]) + a4[6])
-            p = p + h6 * (a1[7] + 2.0 * (a2[7] + a3[7]) + a4[7])
-            q = q + h6 * (a1[8] + 2.0 * (a2[8] + a3[8]) + a4[8])
-            r = r + h6 * (a1[9] + 2.0 * (a2[9] + a3[9]) + a4[9])
-            nq = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-            qw, qx, qy, qz = qw * nq, qx * nq, qy * nq, qz * nq
-        x[0, i], x[1, i], x[2, i] = pn, pe, pd
-        x[3, i], x[4, i], x[5, i] = vn, ve, vd
-        x[6, i], x[7, i], x[8, i], x[9, i] = qw, qx, qy, qz
-        x[10, i], x[11, i], x[12, i] = p, q, r
+    wn = wind[0, i] + gust[0, i]
+    we = wind[1, i] + gust[1, i]
+    wd = wind[2, i] + gust[2, i]
+    pn, pe, pd = x[0, i], x[1, i], x[2, i]
+    vn, ve, vd = x[3, i], x[4, i], x[5, i]
+    qw, qx, qy, qz = x[6, i], x[7, i], x[8, i], x[9, i]
+    p, q, r = x[10, i], x[11, i], x[12, i]
+    c = (fx0[i], fy0[i], 0.0, wn, we, wd, kl[i], kq[i], kr[i], m_inv[i], g)
+    for _ in range(steps):
+        T = Mx = My = Mz = 0.0
+        for j in range(nr):
+            u = rotors[j, i] + alpha[i] * (cmd[j, i] - rotors[j, i])
+            rotors[j, i] = u
+            if j == 0:
+                T, Mx, My, Mz = A[0, 0, i] * u, A[1, 0, i] * u, A[2, 0, i] * u, A[3, 0, i] * u
+            else:
+                T += A[0, j, i] * u
+                Mx += A[1, j, i] * u
+                My += A[2, j, i] * u
+                Mz += A[3, j, i] * u
+        fz = fzx[i] - T
+        Lx, Ly, Lz = Mx + nx[i], My + ny[i], Mz + nz[i]
+        a1 = _deriv1(vn, ve, vd, qw, qx, qy, qz, p, q, r, c[0], c[1], fz, c[3], c[4], c[5], c[6], c[7],
+                     c[8], c[9], c[10], Lx, Ly, Lz, ix[i], iy[i], iz[i], cx[i], cy[i], cz[i])
+        a2 = _deriv1(vn + h2 * a1[0], ve + h2 * a1[1], vd + h2 * a1[2], qw + h2 * a1[3], qx + h2 * a1[4],
+                     qy + h2 * a1[5], qz + h2 * a1[6], p + h2 * a1[7], q + h2 * a1[8], r + h2 * a1[9],
+                     c[0], c[1], fz, c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], Lx, Ly, Lz,
+                     ix[i], iy[i], iz[i], cx[i], cy[i], cz[i])
+        a3 = _deriv1(vn + h2 * a2[0], ve + h2 * a2[1], vd + h2 * a2[2], qw + h2 * a2[3], qx + h2 * a2[4],
+                     qy + h2 * a2[5], qz + h2 * a2[6], p + h2 * a2[7], q + h2 * a2[8], r + h2 * a2[9],
+                     c[0], c[1], fz, c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], Lx, Ly, Lz,
+                     ix[i], iy[i], iz[i], cx[i], cy[i], cz[i])
+        a4 = _deriv1(vn + h * a3[0], ve + h * a3[1], vd + h * a3[2], qw + h * a3[3], qx + h * a3[4],
+                     qy + h * a3[5], qz + h * a3[6], p + h * a3[7], q + h * a3[8], r + h * a3[9],
+                     c[0], c[1], fz, c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], Lx, Ly, Lz,
+                     ix[i], iy[i], iz[i], cx[i], cy[i], cz[i])
+        pn += h6 * (vn + 2.0 * (vn + h2 * a1[0]) + 2.0 * (vn + h2 * a2[0]) + (vn + h * a3[0]))
+        pe += h6 * (ve + 2.0 * (ve + h2 * a1[1]) + 2.0 * (ve + h2 * a2[1]) + (ve + h * a3[1]))
+        pd += h6 * (vd + 2.0 * (vd + h2 * a1[2]) + 2.0 * (vd + h2 * a2[2]) + (vd + h * a3[2]))
+        vn = vn + h6 * (a1[0] + 2.0 * (a2[0] + a3[0]) + a4[0])
+        ve = ve + h6 * (a1[1] + 2.0 * (a2[1] + a3[1]) + a4[1])
+        vd = vd + h6 * (a1[2] + 2.0 * (a2[2] + a3[2]) + a4[2])
+        qw += h6 * (a1[3] + 2.0 * (a2[3] + a3[3]) + a4[3])
+        qx += h6 * (a1[4] + 2.0 * (a2[4] + a3[4]) + a4[4])
+        qy += h6 * (a1[5] + 2.0 * (a2[5] + a3[5]) + a4[5])
+        qz += h6 * (a1[6] + 2.0 * (a2[6] + a3[6]) + a4[6])
+        p = p + h6 * (a1[7] + 2.0 * (a2[7] + a3[7]) + a4[7])
+        q = q + h6 * (a1[8] + 2.0 * (a2[8] + a3[8]) + a4[8])
+        r = r + h6 * (a1[9] + 2.0 * (a2[9] + a3[9]) + a4[9])
+        nq = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        qw, qx, qy, qz = qw * nq, qx * nq, qy * nq, qz * nq
+    x[0, i], x[1, i], x[2, i] = pn, pe, pd
+    x[3, i], x[4, i], x[5, i] = vn, ve, vd
+    x[6, i], x[7, i], x[8, i], x[9, i] = qw, qx, qy, qz
+    x[10, i], x[11, i], x[12, i] = p, q, r
 
 
 def _numba_kernel():
     """_rk4_kernel compiled (with _deriv1 inlined into it), once per process; numba's cache keeps
     the machine code between processes."""
-    global _compiled, _deriv1
+    global _compiled, _deriv1, _rk4_trial
     if _compiled is None:
         import numba
 
         _deriv1 = numba.njit(cache=True, fastmath=False, inline="always")(_deriv1)
+        _rk4_trial = numba.njit(cache=True, fastmath=False, inline="always")(_rk4_trial)
         _compiled = numba.njit(cache=True, fastmath=False)(_rk4_kernel)
     return _compiled
 
@@ -346,16 +354,18 @@ def rk4_steps_numba(c: PlantConstants, x, rotors, cmd, gust, h: float, steps: in
                 c.kr, c.fx0, c.fy0, c.fz0, c.nx, c.ny, c.nz, c.alloc_scaled, c.motor_alpha, c.wind, steps)
 
 
-BACKENDS = ("auto", "numpy", "numba")
+# numpy: everything in numpy over trials (the reference); numba: the plant's RK4 compiled, the
+# rest numpy; fused: one compiled kernel per control tick for the whole loop (offboard.batch_fused).
+BACKENDS = ("auto", "numpy", "numba", "fused")
 
 
 def resolve_backend(backend: str) -> str:
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r} (one of {', '.join(BACKENDS)})")
     if backend == "auto":
-        return "numba" if _numba_found else "numpy"
-    if backend == "numba" and not _numba_found:
-        raise ValueError("backend 'numba' needs the numba package (pip install numba)")
+        return "fused" if _numba_found else "numpy"
+    if backend in ("numba", "fused") and not _numba_found:
+        raise ValueError(f"backend {backend!r} needs the numba package (pip install numba)")
     return backend
 
 
@@ -796,6 +806,8 @@ class BatchClosedLoop:
         self.gust_steps = max(1, int(round(GUST_UPDATE_S / self.physics_dt_s)))
         self.envelope = envelope or Envelope()
         self.backend = resolve_backend(backend)
+        if backend == "auto" and self.backend == "fused" and not BatchMixer(controller.mixer).closed_form:
+            self.backend = "numba"      # the fused kernel's mixer has the closed form only
         self.consts = plant_constants(params, controller.vehicle.gravity_m_s2, self.physics_dt_s)
         # The estimate's delay in whole control periods: the newest sample at least delay_s old.
         tick_s = self.steps_per_tick * self.physics_dt_s
@@ -878,6 +890,10 @@ class BatchClosedLoop:
         """Fly every trial along ``ref`` (one entry per control tick, the first the start): the
         estimate at tick k gives the setpoint that flies to tick k+1. A trial that fails is
         dropped from the arrays (its metrics kept as they were), so the living pay for none."""
+        if self.backend == "fused":
+            from . import batch_fused
+
+            return batch_fused.run(self, ref, rng, record)
         n, K = self.n, len(ref.t_s) - 1
         w = self
         act = np.arange(n)                       # the trials still flying, in their order

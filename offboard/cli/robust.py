@@ -64,8 +64,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="run the shards on an existing Dask cluster")
     p.add_argument("--shard-trials", type=int, metavar="N",
                    help="trials per task (default: robust.shard_trials, 500); part of what the seed fixes")
-    p.add_argument("--backend", choices=("auto", "numpy", "numba"), default="auto",
-                   help="plant kernel (default auto: numba when installed)")
+    p.add_argument("--backend", choices=("auto", "numpy", "numba", "fused"), default="auto",
+                   help="simulator kernel: numpy, numba (the plant compiled), fused (the whole loop compiled); default auto: fused when numba is installed")
     p.add_argument("--out", default="robust-out", metavar="DIR",
                    help="where the picture, summary.json and the worst trials' vehicle files go "
                         "(default robust-out)")
