@@ -6,13 +6,15 @@ closed loop it must equal, in one run.
   figure-8; ``scalar_steps_per_s`` is its physics steps per wall second (the scalar plant alone is
   ``scalar_plant_steps_per_s``).
 - batch, in this process: offboard.batch_sim.BatchClosedLoop on the same loop with ``--trials``
-  vehicles hovering in the sweep's wind, gusts and noise (the numba kernel, then the numpy one on
-  the same trials, then the controller at 1 kHz);
+  vehicles hovering in the sweep's wind, gusts and noise, on each backend: fused (the whole loop
+  one compiled kernel per control tick, offboard.batch_fused), numba (the plant compiled, the rest
+  numpy), numpy; then fused and numba with the controller at 1 kHz, and at the sweep's shard size;
   a vehicle-step is one trial advanced by one 1 ms physics step, its controller, flight stack
   and estimate included at their rates.
 - sweep: ``offboard robust``'s run_sweep for 10,000 trials of a 20 s flight (figure-8 then hover)
-  on a Dask LocalCluster of 1 and of 2 single-threaded workers: wall time and vehicle-steps/s;
-  ``vehicle_steps_per_s`` is the 2-worker figure (the whole machine).
+  on a Dask LocalCluster of 1 and of 2 single-threaded workers (``--sweep-backends``, default
+  fused; ``fused,numba`` adds the older kernel's pair): wall time and vehicle-steps/s;
+  ``vehicle_steps_per_s`` is the first backend's 2-worker figure (the whole machine).
 
 The trials are x500s drawn from the published practice's ranges except rotor efficiency (+-5 %) and
 payload (up to 20 %), so that nearly all fly the whole 20 s (a failed trial stops costing steps; the
@@ -103,9 +105,10 @@ def batch_rate(spec, trials: int, seconds: float, backend: str, rate_hz: float |
             "failed": int((r.failure != 0).sum()), "load_1min": la}
 
 
-def sweep_rate(spec, workers: int, flight_s: float) -> dict:
+def sweep_rate(spec, workers: int, flight_s: float, backend: str) -> dict:
     from offboard.robust import dask_client, run_on_client, _combine, simulate_shard
 
+    spec = dataclasses.replace(spec, backend=backend)
     la = load()
     with dask_client(workers, None) as client:
         # Warm every worker (imports, numba's cache) before the clock starts.
@@ -115,7 +118,7 @@ def sweep_rate(spec, workers: int, flight_s: float) -> dict:
         t0 = time.perf_counter()
         r = _combine(spec, run_on_client(client, spec), 0.0, workers, "bench")
         wall = time.perf_counter() - t0
-    return {"workers": workers, "trials": spec.trials, "flight_s": flight_s, "shard_trials": spec.shard_trials,
+    return {"backend": backend, "workers": workers, "trials": spec.trials, "flight_s": flight_s, "shard_trials": spec.shard_trials,
             "vehicle_steps": r.vehicle_steps, "wall_s": wall, "vehicle_steps_per_s": r.vehicle_steps / wall,
             "success_fraction": r.success_fraction, "load_1min": la}
 
@@ -126,6 +129,8 @@ def main(argv=None) -> int:
     p.add_argument("--trials", type=int, default=4000, help="trials of the in-process runs (default 4000)")
     p.add_argument("--sweep-trials", type=int, default=10000, help="trials of the Dask sweeps (default 10000)")
     p.add_argument("--no-sweep", action="store_true", help="skip the Dask sweeps")
+    p.add_argument("--sweep-backends", default="fused",
+                   help="comma-separated backends of the Dask sweeps, each on 1 and 2 workers (default fused)")
     args = p.parse_args(argv)
     smoke = args.smoke
     trials = 64 if smoke else args.trials
@@ -137,24 +142,31 @@ def main(argv=None) -> int:
     la = load()
     sc = scalar_rates(spec, 0.2 if smoke else 4.0)
     sc["load_1min"] = la
-    batch = [batch_rate(spec, trials, seconds, "numba"), batch_rate(spec, trials, min(seconds, 2.0), "numpy"),
-             batch_rate(spec, trials, min(seconds, 2.0), "numba", rate_hz=1000.0)]
-    sweeps = [] if args.no_sweep else [sweep_rate(spec, 1, flight_s), sweep_rate(spec, 2, flight_s)]
+    short = min(seconds, 2.0)
+    batch = [batch_rate(spec, trials, seconds, "fused"), batch_rate(spec, trials, seconds, "numba"),
+             batch_rate(spec, trials, short, "numpy"),
+             batch_rate(spec, trials, short, "fused", rate_hz=1000.0),
+             batch_rate(spec, trials, short, "numba", rate_hz=1000.0),
+             batch_rate(spec, spec.shard_trials, seconds, "fused"), batch_rate(spec, spec.shard_trials, seconds, "numba")]
+    backends = [b for b in args.sweep_backends.split(",") if b]
+    sweeps = [] if args.no_sweep else [sweep_rate(spec, w, flight_s, b) for b in backends for w in (1, 2)]
     rows.append({"what": "scalar closed loop (sim_bridge + Controller)", "steps_s": sc["scalar_steps_per_s"],
                  "wall_s": sc["scalar_steps"] / sc["scalar_steps_per_s"], "load": sc["load_1min"]})
     for b in batch:
         rows.append({"what": f"batch in process, {b['backend']}, {b['trials']} trials, control {b['control_rate_hz']:g} Hz",
                      "steps_s": b["vehicle_steps_per_s"], "wall_s": b["wall_s"], "load": b["load_1min"]})
     for s in sweeps:
-        rows.append({"what": f"sweep {s['trials']} x {s['flight_s']:g} s, Dask {s['workers']} worker(s)",
+        rows.append({"what": f"sweep {s['trials']} x {s['flight_s']:g} s, {s['backend']}, Dask {s['workers']} worker(s)",
                      "steps_s": s["vehicle_steps_per_s"], "wall_s": s["wall_s"], "load": s["load_1min"]})
-    headline = sweeps[-1]["vehicle_steps_per_s"] if sweeps else batch[0]["vehicle_steps_per_s"]
+    headline = sweeps[1]["vehicle_steps_per_s"] if sweeps else batch[0]["vehicle_steps_per_s"]
     result = {"smoke": smoke, "vehicle_steps_per_s": headline, "scalar_steps_per_s": sc["scalar_steps_per_s"],
               "speedup_vs_scalar": headline / sc["scalar_steps_per_s"], "scalar": sc, "batch": batch,
               "sweeps": sweeps,
               "scaling_1_to_2_workers": (sweeps[1]["vehicle_steps_per_s"] / sweeps[0]["vehicle_steps_per_s"]
-                                         if len(sweeps) == 2 else None),
-              "numba_over_numpy": batch[0]["vehicle_steps_per_s"] / batch[1]["vehicle_steps_per_s"]}
+                                         if len(sweeps) >= 2 else None),
+              "numba_over_numpy": batch[1]["vehicle_steps_per_s"] / batch[2]["vehicle_steps_per_s"],
+              "fused_over_numba": batch[0]["vehicle_steps_per_s"] / batch[1]["vehicle_steps_per_s"],
+              "fused_over_numba_shard": batch[5]["vehicle_steps_per_s"] / batch[6]["vehicle_steps_per_s"]}
     path = write_result("batch_sim", result, args.out, args.smoke)
     if args.json:
         print(json.dumps(result))

@@ -41,6 +41,7 @@ M_SUMSQ, M_MAXERR, M_FINAL, M_TILT, M_SPEED, M_SATTICKS, M_RUN, M_LONGEST, M_COU
 R_POS, R_VEL, R_ACC, R_JERK, R_YAW, R_YAWRATE, R_N = 0, 3, 6, 9, 12, 13, 14
 
 _compiled = None
+_rk4_trial = bs._rk4_trial      # the plant's one copy; compiled by kernel()
 
 
 def _shift_interval(base, d, umax):  # pragma: no cover - compiled
@@ -130,6 +131,15 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
     jn0, je0, jd0 = refs[R_JERK, k], refs[R_JERK + 1, k], refs[R_JERK + 2, k]
     yaw_ref, yaw_rate_ref = refs[R_YAW, k], refs[R_YAWRATE, k]
     rn1, re1, rd1 = refs[R_POS, k + 1], refs[R_POS + 1, k + 1], refs[R_POS + 2, k + 1]
+    # What every trial shares this tick: the reference yaw's cosine and sine (for the yaw error
+    # and the attitude setpoint), the tilt limit's.
+    cyr, syr = math.cos(yaw_ref), math.sin(yaw_ref)
+    cyr2, syr2 = math.cos(yaw_ref / 2), math.sin(yaw_ref / 2)
+    lim_t = cc[C_TILT]
+    slim, clim = math.sin(lim_t), math.cos(lim_t)
+    # Below this cosine of the tilt the envelope's tilt test is made exactly; above it the tilt is
+    # surely inside (the margin is far above round-off).
+    cos_guard = math.cos(math.radians(env[0])) + 1e-9
     failed = 0
     for jj in range(act.shape[0]):
         i = act[jj]
@@ -159,11 +169,18 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
             p = p + noise[9, jj] * nstd[3, i]
             q = q + noise[10, jj] * nstd[3, i]
             r = r + noise[11, jj] * nstd[3, i]
-        # --- the controller (BatchController.command) ---
+        # --- the controller (BatchController.command; cos/sin of known angles by algebra) ---
         phi = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
         theta = math.asin(min(max(2.0 * (qw * qy - qz * qx), -1.0), 1.0))
-        psi = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        c, s = math.cos(psi), math.sin(psi)
+        ya, yb = 2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)
+        psi = math.atan2(ya, yb)
+        # cos and sin of psi without the trigonometry (equal to round-off): the numpy path's
+        # transcendental calls are SIMD, here they would be most of the controller's time.
+        yn = math.sqrt(ya * ya + yb * yb)
+        if yn > 0.0:
+            c, s = yb / yn, ya / yn
+        else:
+            c, s = math.cos(psi), math.sin(psi)
         if k > 0 and dt > 0.0:      # EstimateConditioner.update
             lx, ly, lz, lvx, lvy, lvz = last[0, i], last[1, i], last[2, i], last[3, i], last[4, i], last[5, i]
             jx = pn - lx - 0.5 * (vn + lvx) * dt
@@ -186,8 +203,8 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
         ex, ey, ez = c * dxn + s * dyn, -s * dxn + c * dyn, pd - zr_
         dvn, dve = vn - vxr, ve - vyr
         evx, evy, evz = c * dvn + s * dve, -s * dvn + c * dve, vd - vzr
-        dpsi = psi - yaw_ref
-        e_psi = math.atan2(math.sin(dpsi), math.cos(dpsi))
+        sd, cd = s * cyr - c * syr, c * cyr + s * syr      # sin and cos of psi - yaw_ref
+        e_psi = math.atan2(sd, cd)
         ex = min(max(ex, -cc[C_EXMAX]), cc[C_EXMAX])
         ey = min(max(ey, -cc[C_EYMAX]), cc[C_EYMAX])
         if cc[C_FF] != 0.0:
@@ -199,23 +216,32 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
                 an, ae, ad = an + kv * vxr, ae + kv * vyr, ad + kv * vzr
             af, ar_ = c * an + s * ae, -s * an + c * ae
             vzf = cc[C_G] - ad
-            t_ff = cc[C_M] * math.sqrt(af * af + ar_ * ar_ + vzf * vzf)
+            a3 = math.sqrt(af * af + ar_ * ar_ + vzf * vzf)
+            t_ff = cc[C_M] * a3
+            hh = math.sqrt(af * af + vzf * vzf)
             theta_ref = math.atan2(-af, vzf)
-            phi_ref = math.atan2(ar_, math.hypot(af, vzf))
+            phi_ref = math.atan2(ar_, hh)
             daf = c * jn + s * je + yaw_rate_ref * ar_
             dar = -s * jn + c * je - yaw_rate_ref * af
             h2 = af * af + vzf * vzf
             theta_rate = (vzf * -daf - (-af) * -jd) / h2
-            hh = math.sqrt(h2)
             dh = ((-af) * -daf + vzf * -jd) / hh
             phi_rate = (hh * dar - ar_ * dh) / (h2 + ar_ * ar_)
-            lim = cc[C_TILT]
-            if abs(theta_ref) > lim:
-                theta_ref, theta_rate = math.copysign(lim, theta_ref), 0.0
-            if abs(phi_ref) > lim:
-                phi_ref, phi_rate = math.copysign(lim, phi_ref), 0.0
-            sf, cf = math.sin(phi_ref), math.cos(phi_ref)
-            st, ct = math.sin(theta_ref), math.cos(theta_ref)
+            # sin and cos of the reference tilt from the thrust direction (or the limit's).
+            if abs(theta_ref) > lim_t:
+                theta_ref, theta_rate = math.copysign(lim_t, theta_ref), 0.0
+                st, ct = math.copysign(slim, theta_ref), clim
+            elif hh > 0.0:
+                st, ct = -af / hh, vzf / hh
+            else:
+                st, ct = math.sin(theta_ref), math.cos(theta_ref)
+            if abs(phi_ref) > lim_t:
+                phi_ref, phi_rate = math.copysign(lim_t, phi_ref), 0.0
+                sf, cf = math.copysign(slim, phi_ref), clim
+            elif a3 > 0.0:
+                sf, cf = ar_ / a3, hh / a3
+            else:
+                sf, cf = math.sin(phi_ref), math.cos(phi_ref)
             p_ref = phi_rate - st * yaw_rate_ref
             q_ref = cf * theta_rate + sf * ct * yaw_rate_ref
             r_ref = -sf * theta_rate + cf * ct * yaw_rate_ref
@@ -283,15 +309,14 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
             ph = min(max(U[1], -lim), lim)
             th = min(max(U[2], -lim), lim)
             att_sat = ph != U[1] or th != U[2]
-            dps = psi - yaw_ref
-            if dps != 0.0:      # retilt
-                bx, by, bz = math.cos(ph) * math.sin(th), -math.sin(ph), math.cos(ph) * math.cos(th)
-                cd, sd = math.cos(dps), math.sin(dps)
+            if psi - yaw_ref != 0.0:      # retilt
+                cph, sph = math.cos(ph), math.sin(ph)
+                bx, by, bz = cph * math.sin(th), -sph, cph * math.cos(th)
                 bx, by = cd * bx - sd * by, sd * bx + cd * by
-                ph, th = math.atan2(-by, math.hypot(bx, bz)), math.atan2(bx, bz)
+                ph, th = math.atan2(-by, math.sqrt(bx * bx + bz * bz)), math.atan2(bx, bz)
             cf2, sf2 = math.cos(ph / 2), math.sin(ph / 2)
             ct2, st2 = math.cos(th / 2), math.sin(th / 2)
-            cp2, sp2_ = math.cos(yaw_ref / 2), math.sin(yaw_ref / 2)
+            cp2, sp2_ = cyr2, syr2
             sp1 = cf2 * ct2 * cp2 + sf2 * st2 * sp2_
             sp2 = sf2 * ct2 * cp2 - cf2 * st2 * sp2_
             sp3 = cf2 * st2 * cp2 + sf2 * ct2 * sp2_
@@ -347,8 +372,8 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
         for ui in range(nu + 1):
             stop = gust_at[ui] if ui < nu else spt
             if stop > st_:
-                bs._rk4_trial(x, rotors, cmd, gust, i, h, m_inv, g, ix, iy, iz, cx, cy, cz, kl, kq, kr, fx0,
-                              fy0, fz0, nx, ny, nz, A, alpha, wind, stop - st_)
+                _rk4_trial(x, rotors, cmd, gust, i, h, m_inv, g, ix, iy, iz, cx, cy, cz, kl, kq, kr, fx0,
+                           fy0, fz0, nx, ny, nz, A, alpha, wind, stop - st_)
                 st_ = stop
             if ui < nu:
                 for a in range(3):
@@ -357,7 +382,8 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
         pn, pe, pd = x[0, i], x[1, i], x[2, i]
         vn, ve, vd = x[3, i], x[4, i], x[5, i]
         qx, qy = x[7, i], x[8, i]
-        tilt = math.acos(min(max(1.0 - 2.0 * (qx * qx + qy * qy), -1.0), 1.0)) * (180.0 / math.pi)
+        # The tilt's cosine: the largest tilt is kept as the smallest cosine (acos is monotone).
+        ctilt = min(max(1.0 - 2.0 * (qx * qx + qy * qy), -1.0), 1.0)
         speed = math.sqrt(vn * vn + ve * ve + vd * vd)
         alt = -pd
         cd_ = bs.OK
@@ -367,7 +393,7 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
             cd_ = bs.ALTITUDE
         if speed > env[1]:
             cd_ = bs.SPEED
-        if tilt > env[0]:
+        if ctilt < cos_guard and math.acos(ctilt) * (180.0 / math.pi) > env[0]:
             cd_ = bs.TILT
         if pd >= 0.0:
             cd_ = bs.CRASH
@@ -385,7 +411,7 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
             met[M_COUNT, i] += 1.0
             met[M_MAXERR, i] = max(met[M_MAXERR, i], err)
             met[M_FINAL, i] = err
-            met[M_TILT, i] = max(met[M_TILT, i], tilt)
+            met[M_TILT, i] = min(met[M_TILT, i], ctilt)
             met[M_SPEED, i] = max(met[M_SPEED, i], speed)
         else:
             failed += 1
@@ -408,11 +434,12 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
 def kernel():
     """_tick compiled (the mixer, interval and plant helpers inlined), once per process; numba's
     cache keeps the machine code between processes."""
-    global _compiled, _mix, _shift_interval
+    global _compiled, _mix, _shift_interval, _rk4_trial
     if _compiled is None:
         import numba
 
-        bs._numba_kernel()          # compiles bs._rk4_trial, which _tick calls
+        bs._numba_kernel()          # compiles bs._rk4_trial, inlined into _tick
+        _rk4_trial = bs._rk4_trial
         opts = dict(cache=True, fastmath=False, error_model="numpy")
         _shift_interval = numba.njit(inline="always", **opts)(_shift_interval)
         _mix = numba.njit(inline="always", **opts)(_mix)
@@ -479,8 +506,10 @@ def run(loop: "bs.BatchClosedLoop", ref: "bs.RefTable", rng: np.random.Generator
     noisy = np.ascontiguousarray(loop._noisy)
     nstd = np.ascontiguousarray(np.stack([tp.position_noise_m, tp.velocity_noise_m_s, tp.attitude_noise_rad,
                                           tp.rate_noise_rad_s]))
+    met = np.zeros((M_N, n))
+    met[M_TILT] = 1.0               # the cosine of the largest tilt (level)
     state = dict(integ=np.zeros((4, n)), cbias=np.zeros((3, n)), roff=np.zeros((3, n)), last=np.zeros((6, n)),
-                 irate=np.zeros((3, n)), met=np.zeros((M_N, n)), code=np.zeros(n, dtype=np.int64))
+                 irate=np.zeros((3, n)), met=met, code=np.zeros(n, dtype=np.int64))
     refs = np.ascontiguousarray(np.vstack([ref.position_ned_m, ref.velocity_ned_m_s, ref.accel_ned_m_s2,
                                            ref.jerk_ned_m_s3, ref.yaw_rad, ref.yaw_rate_rad_s]))
     record = np.asarray(record, dtype=int)
@@ -537,7 +566,7 @@ def run(loop: "bs.BatchClosedLoop", ref: "bs.RefTable", rng: np.random.Generator
     with np.errstate(invalid="ignore", divide="ignore"):
         rms = np.sqrt(met[M_SUMSQ] / np.maximum(count, 1))
     return bs.BatchResult(rms_error_m=rms, max_error_m=met[M_MAXERR].copy(), final_error_m=met[M_FINAL].copy(),
-                          max_tilt_deg=met[M_TILT].copy(), max_speed_m_s=met[M_SPEED].copy(),
+                          max_tilt_deg=np.degrees(np.arccos(met[M_TILT])), max_speed_m_s=met[M_SPEED].copy(),
                           saturated_fraction=met[M_SATTICKS] / max(K, 1),
                           longest_saturation_s=met[M_LONGEST] * loop.control_dt_s, failure=failure,
                           failure_time_s=failure_t, vehicle_steps=int(count.sum()) * spt,

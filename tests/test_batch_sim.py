@@ -1,5 +1,6 @@
 """The batch closed loop against the scalar one: sim_bridge's Plant + Estimator + FlightStack and
-offboard's Controller, one trial step by step, in every output mode and on both kernels."""
+offboard's Controller, one trial step by step, in every output mode and on every kernel; and the
+fused kernel against the numpy path over many noisy, delayed, gusty trials, some of which fail."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -56,7 +57,7 @@ def batch_params(v, n):
     return tp
 
 
-@pytest.mark.parametrize("backend", ["numpy", "numba"])
+@pytest.mark.parametrize("backend", ["numpy", "numba", "fused"])
 @pytest.mark.parametrize("config,mode", [("x500.toml", "thrust-torque"), ("x500.toml", "rates"),
                                          ("sih_quadx.toml", "attitude"), ("sih_quadx.toml", "rates")])
 def test_one_trial_equals_the_scalar_closed_loop(config, mode, backend):
@@ -73,6 +74,50 @@ def test_one_trial_equals_the_scalar_closed_loop(config, mode, backend):
     err = np.abs(got - truth)
     # Round-off only: positions to 1e-9 m, attitude and rates to 1e-9 after seconds of flight.
     assert err.max() < 1e-9, f"largest difference {err.max():.3g} at tick {np.unravel_index(err.argmax(), err.shape)}"
+
+
+@pytest.mark.parametrize("config,mode", [("x500.toml", "thrust-torque"), ("x500.toml", "rates"),
+                                         ("sih_quadx.toml", "attitude")])
+def test_fused_kernel_equals_the_numpy_path(config, mode):
+    """Noise, bias, delays of 0-3 control periods (not the same for all), gusts, and trials that
+    fail on the way (weak rotors, strong wind): the same metrics, failures, traces and draws."""
+    cfg = load_config(CONFIGS / config)
+    v = cfg.vehicle
+    ctl = Controller(design(v, cfg.controller, KIND[mode]), v, cfg.controller, mode)
+    rng = np.random.default_rng(11)
+    n = 24
+    rotor = rng.uniform(0.9, 1.1, (n, 4))
+    rotor[3:6] *= 0.55                                 # these cannot climb: altitude failures
+    wind = np.zeros((n, 3))
+    wind[:, 0] = rng.uniform(0.0, 3.0, n)
+    wind[6:8, 0] = 14.0                                # blown out of the envelope
+    tp = TrialParams.nominal(
+        v, n, mass_kg=v.mass_kg * rng.uniform(0.9, 1.3, n), rotor_scale=rotor,
+        motor_time_constant_s=v.motor_time_constant_s * rng.uniform(0.9, 1.1, n),
+        drag_linear_n_per_m_s=0.3, drag_quadratic_n_per_m2_s2=0.02, wind_ned_m_s=wind,
+        gust_std_m_s=rng.uniform(0.0, 0.8, n), external_moment_body_nm=(0.01, -0.005, 0.0),
+        position_noise_m=np.where(np.arange(n) % 3 == 0, 0.0, 0.003), velocity_noise_m_s=0.01,
+        attitude_noise_rad=np.where(np.arange(n) % 4 == 0, 0.0, 0.003), rate_noise_rad_s=0.01,
+        position_bias_m=(0.02, -0.01, 0.0), delay_s=rng.choice([0.0, 0.004, 0.008, 0.012], n))
+    traj = load_trajectory("figure8", (0.0, 0.0, 0.0), 2.0, period_s=6.0, ramp_s=1.0)
+    ticks = 4 * 250
+    ref = RefTable.sample(traj, np.arange(ticks + 1) / cfg.controller.rate_hz)
+    record = [0, 4, 7, 9]
+    got = {b: BatchClosedLoop(ctl, tp, backend=b).run(ref, np.random.default_rng(5), record=record)
+           for b in ("numpy", "fused")}
+    a, f = got["numpy"], got["fused"]
+    failed = a.failure != 0
+    assert 3 <= failed.sum() < n - 6                   # some fail, most fly on
+    assert np.array_equal(a.failure, f.failure) and a.vehicle_steps == f.vehicle_steps
+    assert np.array_equal(a.failure_time_s, f.failure_time_s, equal_nan=True)
+    for name in ("rms_error_m", "max_error_m", "final_error_m", "max_tilt_deg", "max_speed_m_s",
+                 "saturated_fraction", "longest_saturation_s"):
+        assert np.abs(getattr(a, name) - getattr(f, name)).max() < 1e-9, name
+    # The traces to the failure of the trials that failed, to the end of the others.
+    for j, i in enumerate(record):
+        upto = ticks + 1 if not failed[i] else int(round(a.failure_time_s[i] * cfg.controller.rate_hz)) + 1
+        assert np.abs(a.trace[:upto, :, j] - f.trace[:upto, :, j]).max() < 1e-9, i
+    assert failed[record].any() and not failed[record].all()
 
 
 def test_numba_kernel_equals_numpy_kernel():

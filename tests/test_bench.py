@@ -118,5 +118,5 @@ def test_batch_sim_smoke(tmp_path):
     doc = smoke("batch_sim", tmp_path, timeout_s=220)
     assert finite_positive(doc["vehicle_steps_per_s"]) and finite_positive(doc["scalar_steps_per_s"])
     assert [s["workers"] for s in doc["sweeps"]] == [1, 2]
-    assert {b["backend"] for b in doc["batch"]} == {"numba", "numpy"}
+    assert {b["backend"] for b in doc["batch"]} == {"fused", "numba", "numpy"}
     assert all(b["vehicle_steps"] > 0 for b in doc["batch"])
