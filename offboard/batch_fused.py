@@ -5,7 +5,10 @@ flight stack, mixer, plant and metrics fused per trial.
 numpy path makes some hundred numpy calls over the trials (each a pass over memory, and a few
 microseconds of Python); this kernel takes each living trial once, keeps its numbers in registers
 from the estimate to the metrics, and writes back its state. It is the numpy path's arithmetic
-per trial, in the same order, so the two agree to round-off (``tests/test_batch_sim.py``); its
+per trial, in the same order, except that the cosine and sine of an angle it has just computed
+from a ratio (the heading, the reference tilt, the yaw error) are taken from that ratio, and the
+largest tilt is kept as its cosine: scalar transcendental calls are dear where numpy's are SIMD.
+The two agree to round-off (``tests/test_batch_sim.py``); its
 constants are read from the same objects the numpy path reads them from (the scalar
 :class:`~offboard.controller.Controller` through :class:`~offboard.batch_sim.BatchController`,
 :class:`~offboard.batch_sim.BatchFlightStack`, :class:`~offboard.batch_sim.BatchMixer`,
@@ -478,11 +481,6 @@ def constants(loop: "bs.BatchClosedLoop", bc: "bs.BatchController", fs: "bs.Batc
                 bounds=np.ascontiguousarray(bc.bounds), P=np.ascontiguousarray(bc.mixer.P),
                 t_dir=np.ascontiguousarray(bc.mixer.t_dir), G=np.ascontiguousarray(bc.G), mt=np.ascontiguousarray(bc.mt),
                 fc=fc, env=env)
-
-
-def usable(loop: "bs.BatchClosedLoop") -> bool:
-    """Whether the kernel flies this loop: its mixer has the closed form (every rotor lifts)."""
-    return bs.BatchMixer(loop.ctl.mixer).closed_form
 
 
 def run(loop: "bs.BatchClosedLoop", ref: "bs.RefTable", rng: np.random.Generator, record=()) -> "bs.BatchResult":

@@ -20,8 +20,10 @@ Controller). Two things are deliberately narrower than sim_bridge:
 
 Each trial may differ in every physical parameter (:class:`TrialParams`), including the true rotor
 geometry (allocation) and a thrust scale per rotor. The plant kernel runs on numpy
-(:func:`rk4_step_numpy`); with numba installed a compiled kernel (:func:`rk4_steps_numba`, the same
-arithmetic in the same order, per trial) is used instead (``backend="auto"``).
+(:func:`rk4_step_numpy`) or compiled (``backend="numba"``: :func:`rk4_steps_numba`, the same
+arithmetic in the same order, per trial). ``backend="fused"`` (the ``"auto"`` choice when numba is
+installed) flies the whole loop in one compiled kernel per control tick (:mod:`offboard.batch_fused`);
+the numpy path here stays the reference it is tested against.
 """
 from __future__ import annotations
 
