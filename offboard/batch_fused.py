@@ -115,6 +115,7 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
     nr = rotors.shape[0]
     H = hist.shape[0]
     ns = idx.shape[0]
+    nu_k = K.shape[0]
     mode = int(cc[C_MODE])
     has_i = cc[C_HAS_I] != 0.0
     use_noise = noise.shape[1] > 0
@@ -260,10 +261,11 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
             i0, i1 = integ[0, i], integ[1, i]
             full[12], full[13] = c * i0 + s * i1, -s * i0 + c * i1
             full[14], full[15] = integ[2, i], integ[3, i]
-        for a in range(4):
+        for a in range(4):      # the design's inputs (an attitude design may have 3: T, phi, theta)
             acc = 0.0
-            for b in range(ns):
-                acc += K[a, b] * full[idx[b]]
+            if a < nu_k:
+                for b in range(ns):
+                    acc += K[a, b] * full[idx[b]]
             U[a] = -acc
         U[0] += t_ff
         if cc[C_RATES_FF] != 0.0:
@@ -277,7 +279,9 @@ def _tick(k, spt, h, dt, act, noise, gust_at, gust_rand, refs,
             U[1] += cc[C_KW] * p_ref
             U[2] += cc[C_KW] * q_ref
             U[3] += cc[C_KW] * r_ref
-        finite = math.isfinite(U[0]) and math.isfinite(U[1]) and math.isfinite(U[2]) and math.isfinite(U[3])
+        finite = True
+        for a in range(nu_k):
+            finite = finite and math.isfinite(U[a])
         if not finite:
             U[0], U[1], U[2], U[3] = cc[C_M] * cc[C_G], 0.0, 0.0, 0.0
         # _limit_and_encode: the setpoint (sp0..sp4) and whether it saturated
