@@ -152,6 +152,9 @@ def build_spec(args):
         controller_of(spec)
     except ValueError as e:
         raise ConfigError(cfg.path, "--trajectory", str(e)) from None
+    from ..batch_sim import BatchMixer
+    if args.backend == "fused" and not BatchMixer(controller_of(spec).mixer).closed_form:
+        raise ConfigError(cfg.path, "--backend", "fused needs a mixer whose rotors all lift; use numba or numpy")
     return cfg, spec, dataclasses
 
 
