@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 
 from bench.common import summarize, table, write_result
-from bench.px4_tracking import (POS_VEL_ACC_YAW_MASK, load_average, offboard_run, summarise_runs, tilt_deg,
-                                track_figures, track_metrics)
+from bench.px4_tracking import (POS_VEL_ACC_YAW_MASK, fly_interleaved, offboard_run, summarise_runs, summary_rows,
+                                tilt_deg, times_below, track_figures, track_metrics)
 from offboard import trajectory as traj_mod
 from offboard.config import load_config
 from offboard.envelope import FlightConfig
@@ -161,44 +161,23 @@ def main(argv: list[str] | None = None) -> int:
     spec = fc.trajectory
     opts = fc.options_for(spec)
     runs = 1 if args.smoke else args.runs
-    results: dict[str, list[dict[str, Any]]] = {c: [] for c in controllers}
-    loads = []
     with SitlInstance(ARDUPILOT, params={"GUID_OPTIONS": 8}) as sitl, \
             tempfile.TemporaryDirectory(prefix="ardupilot-tracking-") as tmp:
-        for i in range(runs):
-            for c in controllers:      # interleaved, so a busy spell hits every controller alike
-                load = load_average()
-                t0 = time.monotonic()
-                if c == "ardupilot":
-                    r = fly_guided(sitl.connection, sitl.system_id, fc, spec, opts)
-                else:
-                    res, track = offboard_run(c, args.config, sitl.connection, Path(tmp) / f"{c}-{i}")
-                    r = track_figures(res, track)
-                r["load_1min"], r["wall_s"] = load, time.monotonic() - t0
-                loads.append(load)
-                results[c].append(r)
-                print(f"ardupilot_tracking: run {i + 1}/{runs} {c}: "
-                      + (f"RMS {r['estimate']['rms_m']:.3f} m (estimate), max {r['estimate']['max_m']:.3f} m, "
-                         f"tilt {r['max_tilt_deg']:.1f} deg" if r.get("ok") else f"FAILED: {r.get('error')}")
-                      + f", load {load:.1f}", file=sys.stderr, flush=True)
+        def fly(c: str, i: int) -> dict[str, Any]:
+            if c == "ardupilot":
+                return fly_guided(sitl.connection, sitl.system_id, fc, spec, opts)
+            res, track = offboard_run(c, args.config, sitl.connection, Path(tmp) / f"{c}-{i}")
+            return track_figures(res, track)
+
+        results, loads = fly_interleaved("ardupilot_tracking", runs, controllers, fly)
     summary = {c: summarise_runs(results[c]) for c in controllers}
-    own = summary.get("ardupilot", {}).get("estimate_rms_m")
-    if own:
-        for c in controllers:
-            if c != "ardupilot" and summary[c].get("estimate_rms_m"):
-                summary[c]["times_below_ardupilot"] = own["median"] / summary[c]["estimate_rms_m"]["median"]
+    times_below(summary, controllers, "ardupilot")
     doc = {"config": str(args.config), "trajectory": spec, "trajectory_options": opts, "runs_per_controller": runs,
            "load_1min": summarize(loads), "summary": summary, "flights": results}
-    rows = []
-    for c in controllers:
-        s = summary[c]
-        row = {"controller": c, "complete": f"{s['complete']}/{s['runs']}", "max_tilt_deg": s.get("max_tilt_deg"),
-               "times_below": s.get("times_below_ardupilot")}
-        for key in ("estimate_rms_m", "estimate_max_m"):
-            if key in s:
-                row[key] = s[key]["median"]
-                row[key + "_spread"] = f"{s[key]['min']:.3f}-{s[key]['max']:.3f}"
-        rows.append(row)
+    rows = summary_rows(summary, controllers, ("estimate_rms_m", "estimate_max_m"))
+    for row in rows:
+        s = summary[row["controller"]]
+        row.update(max_tilt_deg=s.get("max_tilt_deg"), times_below=s.get("times_below_ardupilot"))
     print(table(rows, [("controller", "controller", "s"), ("complete", "ok", "s"),
                        ("estimate_rms_m", "RMS est m", ".3f"), ("estimate_rms_m_spread", "range", "s"),
                        ("estimate_max_m", "max est m", ".3f"), ("max_tilt_deg", "tilt deg", ".1f"),

@@ -309,6 +309,56 @@ def summarise_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def fly_interleaved(name: str, runs: int, controllers: list[str], fly, truth: bool = False):
+    """``runs`` flights of each controller, interleaved so a busy spell hits every controller
+    alike; ``fly(controller, i)`` returns one flight's figures. Returns (results per controller,
+    the load average before each flight)."""
+    results: dict[str, list[dict[str, Any]]] = {c: [] for c in controllers}
+    loads = []
+    for i in range(runs):
+        for c in controllers:
+            load = load_average()
+            t0 = time.monotonic()
+            r = fly(c, i)
+            r["load_1min"], r["wall_s"] = load, time.monotonic() - t0
+            loads.append(load)
+            results[c].append(r)
+            if r.get("ok"):
+                line = f"RMS {r['estimate']['rms_m']:.3f} m (estimate), "
+                line += (f"truth {r.get('truth', {}).get('rms_m', math.nan):.3f} m, " if truth
+                         else f"max {r['estimate']['max_m']:.3f} m, ")
+                line += f"tilt {r['max_tilt_deg']:.1f} deg"
+            else:
+                line = f"FAILED: {r.get('error')}"
+            print(f"{name}: run {i + 1}/{runs} {c}: {line}, load {load:.1f}", file=sys.stderr, flush=True)
+    return results, loads
+
+
+def times_below(summary: dict[str, Any], controllers: list[str], own: str) -> None:
+    """Each controller's ``times_below_OWN``: the median estimate RMS of ``own`` (the flight
+    stack's own controller) over its own."""
+    ref = summary.get(own, {}).get("estimate_rms_m")
+    if not ref:
+        return
+    for c in controllers:
+        if c != own and summary[c].get("estimate_rms_m"):
+            summary[c][f"times_below_{own}"] = ref["median"] / summary[c]["estimate_rms_m"]["median"]
+
+
+def summary_rows(summary: dict[str, Any], controllers: list[str], keys: tuple[str, ...]) -> list[dict[str, Any]]:
+    """One table row per controller: complete of runs, and the median and range of each of ``keys``."""
+    rows = []
+    for c in controllers:
+        s = summary[c]
+        row = {"controller": c, "complete": f"{s['complete']}/{s['runs']}"}
+        for key in keys:
+            if key in s:
+                row[key] = s[key]["median"]
+                row[key + "_spread"] = f"{s[key]['min']:.3f}-{s[key]['max']:.3f}"
+        rows.append(row)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
@@ -347,51 +397,28 @@ def main(argv: list[str] | None = None) -> int:
     spec = fc.trajectory
     opts = fc.options_for(spec)
     runs = 1 if args.smoke else args.runs
-    results: dict[str, list[dict[str, Any]]] = {c: [] for c in controllers}
-    loads = []
-    for i in range(runs):
-        for c in controllers:       # interleaved, so a busy spell hits every controller alike
-            load = load_average()
-            t0 = time.monotonic()
-            if c == "px4":
-                r = fly_px4_position(params, fc, spec, opts)
-            elif c.startswith("sim-"):
-                r = fly_sim_bridge(c[4:], params, args.config, seed=i)
-            else:
-                r = fly_offboard(c, params, args.config)
-            r["load_1min"] = load
-            r["wall_s"] = time.monotonic() - t0
-            loads.append(load)
-            results[c].append(r)
-            est = r.get("estimate", {}).get("rms_m")
-            print(f"px4_tracking: run {i + 1}/{runs} {c}: "
-                  + (f"RMS {est:.3f} m (estimate), truth {r.get('truth', {}).get('rms_m', math.nan):.3f} m, "
-                     f"tilt {r['max_tilt_deg']:.1f} deg" if r.get("ok") else f"FAILED: {r.get('error')}")
-                  + f", load {load:.1f}", file=sys.stderr, flush=True)
+
+    def fly(c: str, i: int) -> dict[str, Any]:
+        if c == "px4":
+            return fly_px4_position(params, fc, spec, opts)
+        if c.startswith("sim-"):
+            return fly_sim_bridge(c[4:], params, args.config, seed=i)
+        return fly_offboard(c, params, args.config)
+
+    results, loads = fly_interleaved("px4_tracking", runs, controllers, fly, truth=True)
     summary = {c: summarise_runs(results[c]) for c in controllers}
-    if "px4" in summary and summary["px4"].get("estimate_rms_m"):
-        px4_rms = summary["px4"]["estimate_rms_m"]["median"]
-        for c in controllers:
-            if c != "px4" and summary[c].get("estimate_rms_m"):
-                summary[c]["times_below_px4"] = px4_rms / summary[c]["estimate_rms_m"]["median"]
+    times_below(summary, controllers, "px4")
     for c in ("rates", "attitude"):
         sim, px4 = summary.get(f"sim-{c}", {}), summary.get(c, {})
         if sim.get("estimate_rms_m") and px4.get("estimate_rms_m"):
             summary[f"sim-{c}"]["sim_vs_px4"] = sim["estimate_rms_m"]["median"] / px4["estimate_rms_m"]["median"]
     doc = {"config": str(args.config), "trajectory": spec, "trajectory_options": opts, "px4_params": params,
            "runs_per_controller": runs, "load_1min": summarize(loads), "summary": summary, "flights": results}
-    rows = []
-    for c in controllers:
-        s = summary[c]
-        row = {"controller": c, "complete": f"{s['complete']}/{s['runs']}"}
-        for key in ("estimate_rms_m", "estimate_max_m", "truth_rms_m"):
-            if key in s:
-                row[key] = s[key]["median"]
-                row[key + "_spread"] = f"{s[key]['min']:.3f}-{s[key]['max']:.3f}"
-        row["max_tilt_deg"] = s.get("max_tilt_deg")
-        row["times_below_px4"] = s.get("times_below_px4")
-        row["sim_vs_px4"] = s.get("sim_vs_px4")
-        rows.append(row)
+    rows = summary_rows(summary, controllers, ("estimate_rms_m", "estimate_max_m", "truth_rms_m"))
+    for row in rows:
+        s = summary[row["controller"]]
+        row.update(max_tilt_deg=s.get("max_tilt_deg"), times_below_px4=s.get("times_below_px4"),
+                   sim_vs_px4=s.get("sim_vs_px4"))
     print(table(rows, [("controller", "controller", "s"), ("complete", "ok", "s"),
                        ("estimate_rms_m", "RMS est m", ".3f"), ("estimate_rms_m_spread", "range", "s"),
                        ("estimate_max_m", "max est m", ".3f"), ("truth_rms_m", "RMS truth m", ".3f"),

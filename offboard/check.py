@@ -16,7 +16,7 @@ from typing import Any
 
 from .link.px4 import MODE_FLAG_SAFETY_ARMED, PX4_STACK, autopilot_name, capability_names, version_string
 from .link.stacks import stack_named
-from .link.vehicle_params import decode_param_value, param_name
+from .link.param_wire import decode_param_value, param_id
 
 # Parameters that matter to an offboard flight, and why: the PX4 stack's names (its own list,
 # offboard.link.px4; an ArduCopter's come from offboard.link.ardupilot).
@@ -150,7 +150,7 @@ class _Collector:
             if t == "AUTOPILOT_VERSION":
                 self.version = msg
             elif t == "PARAM_VALUE":
-                self.params[param_name(msg)] = decode_param_value(msg.param_value, msg.param_type, self.bytewise)
+                self.params[param_id(msg.param_id)] = decode_param_value(msg.param_value, msg.param_type, self.bytewise)
             elif t == "SYS_STATUS":
                 self.sys_status = msg
             elif t == "HEARTBEAT":

@@ -9,8 +9,9 @@ earth (fine for the few kilometres a simulated flight covers).
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass
+
+from offboard.link.param_wire import decode_param_value, int_to_wire
 
 from .mavlink_endpoints import mavlink as M
 
@@ -192,7 +193,7 @@ def command_ack(command: int, result: int, target_system: int, target_component:
 def param_value(name: str, value: float, is_int: bool, count: int, index: int):
     if is_int:
         # PX4 encodes integer parameters bytewise in the float field.
-        wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        wire = int_to_wire(int(value))
         ptype = M.MAV_PARAM_TYPE_INT32
     else:
         wire, ptype = float(value), M.MAV_PARAM_TYPE_REAL32
@@ -201,7 +202,4 @@ def param_value(name: str, value: float, is_int: bool, count: int, index: int):
 
 def decode_param(value: float, param_type: int) -> float:
     """The value of a PARAM_SET: integers arrive bytewise (PX4); floats as they are."""
-    if param_type in (M.MAV_PARAM_TYPE_INT32, M.MAV_PARAM_TYPE_UINT32, M.MAV_PARAM_TYPE_INT8,
-                      M.MAV_PARAM_TYPE_UINT8, M.MAV_PARAM_TYPE_INT16, M.MAV_PARAM_TYPE_UINT16):
-        return float(struct.unpack("<i", struct.pack("<f", value))[0])
-    return float(value)
+    return decode_param_value(value, param_type, bytewise=True)

@@ -13,7 +13,7 @@ from offboard.link.ardupilot import ARDUCOPTER, GUIDED_NOGPS, LAND, CopterMode
 from offboard.link.encode import TYPE_MASK_ATTITUDE, TYPE_MASK_RATES
 from offboard.link.px4 import LAND as PX4_LAND, OFFBOARD, PX4_STACK, Px4Mode
 from offboard.link.stacks import flight_stack, stack_named
-from offboard.link.vehicle_params import decode_param_value
+from offboard.link.param_wire import decode_param_value
 from offboard.state import RatesSetpoint
 
 

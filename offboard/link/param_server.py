@@ -21,14 +21,14 @@ from __future__ import annotations
 
 import math
 import queue
-import struct
 import threading
 import time
-from typing import Any, Callable, Protocol
+from typing import Callable, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from .heartbeat import MAV_STATE_ACTIVE, MAVLINK_VERSION
+from .param_wire import int_to_wire, param_id, wire_to_int
 from .px4 import MAV_AUTOPILOT_INVALID, MAV_COMP_ID_ONBOARD_COMPUTER, MAV_TYPE_ONBOARD_CONTROLLER
 
 PARAM_TYPES = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
@@ -58,7 +58,7 @@ def encode(p, value: float) -> float:
     """The float PARAM_VALUE / PARAM_SET carries for ``value``: itself (REAL32), or an INT32's
     four bytes read as a float (bytewise encoding)."""
     if p.type == INT32:
-        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        return int_to_wire(int(value))
     return float(value)
 
 
@@ -67,15 +67,8 @@ def decode(p, wire: float, wire_type: int) -> float:
     INT32 sent bytewise is read back from its bytes; a REAL32 for an INT32 parameter is taken as
     the number it holds, as some ground stations send it)."""
     if p.type == INT32 and wire_type == INT32:
-        return float(struct.unpack("<i", struct.pack("<f", wire))[0])
+        return float(wire_to_int(wire))
     return float(wire)
-
-
-def param_id(raw: Any) -> str:
-    """A PARAM_* message's param_id as text (pymavlink gives str or bytes, NUL-padded)."""
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "replace")
-    return str(raw).split("\x00", 1)[0]
 
 
 class Channel(Protocol):

@@ -6,27 +6,14 @@ Integer parameters come in PARAM_VALUE's float field either bytewise (PX4) or ca
 """
 from __future__ import annotations
 
-import struct
 import threading
 import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
-INT_PARAM_TYPES = frozenset({1, 2, 3, 4, 5, 6})      # MAV_PARAM_TYPE_(U)INT8/16/32
+from .param_wire import INT_PARAM_TYPES, decode_param_value, int_to_wire, param_id
+
 RESEND_S = 0.5                                        # s between reads of a parameter not answered yet
-
-
-def decode_param_value(value: float, param_type: int, bytewise: bool = True) -> float:
-    """A PARAM_VALUE's value: integer types bytewise in the float field (``bytewise``, PX4) or
-    cast (ArduPilot)."""
-    if bytewise and param_type in INT_PARAM_TYPES:
-        return float(struct.unpack("<i", struct.pack("<f", value))[0])
-    return float(value)
-
-
-def param_name(msg) -> str:
-    raw = msg.param_id
-    return (raw if isinstance(raw, str) else raw.decode("ascii", "replace")).rstrip("\x00")
 
 
 class VehicleParams:
@@ -42,7 +29,7 @@ class VehicleParams:
     def _on_message(self, msg) -> None:
         if msg.get_type() == "PARAM_VALUE" and self.transport.from_vehicle(msg):
             with self._cond:
-                self.values[param_name(msg)] = decode_param_value(msg.param_value, msg.param_type, self.bytewise)
+                self.values[param_id(msg.param_id)] = decode_param_value(msg.param_value, msg.param_type, self.bytewise)
                 self._cond.notify_all()
 
     def close(self) -> None:
@@ -74,8 +61,7 @@ class VehicleParams:
         """PARAM_SET ``name`` = ``value`` (cast for a cast-encoding stack), resent until the vehicle's
         PARAM_VALUE shows it, within ``timeout_s``; returns the value it then has (None: no answer)."""
         tr = self.transport
-        wire = float(value) if not (self.bytewise and param_type in INT_PARAM_TYPES) else \
-            struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        wire = int_to_wire(int(value)) if self.bytewise and param_type in INT_PARAM_TYPES else float(value)
         deadline = time.monotonic() + timeout_s
         with self._cond:
             self.values.pop(name, None)
