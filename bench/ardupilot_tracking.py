@@ -20,7 +20,6 @@ Needs ``OFFBOARD_ARDUPILOT_SITL`` (ArduPilot's ``run-copter``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -30,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import summarize, table, write_result
-from bench.px4_tracking import (POS_VEL_ACC_YAW_MASK, fly_interleaved, offboard_run, summarise_runs, summary_rows,
-                                tilt_deg, times_below, track_figures, track_metrics)
+from bench.common import summarize, table
+from bench.px4_tracking import (POS_VEL_ACC_YAW_MASK, finish, fly_interleaved, offboard_run, summarise_runs,
+                                summary_rows, tilt_deg, times_below, track_figures, track_metrics)
 from offboard import trajectory as traj_mod
 from offboard.config import load_config
 from offboard.envelope import FlightConfig
@@ -182,11 +181,7 @@ def main(argv: list[str] | None = None) -> int:
                        ("estimate_rms_m", "RMS est m", ".3f"), ("estimate_rms_m_spread", "range", "s"),
                        ("estimate_max_m", "max est m", ".3f"), ("max_tilt_deg", "tilt deg", ".1f"),
                        ("times_below", "x below ArduPilot", ".1f")]), file=sys.stderr)
-    path = write_result("ardupilot_tracking", doc, args.out, args.smoke)
-    print(f"ardupilot_tracking: wrote {path}", file=sys.stderr)
-    if args.json:
-        print(json.dumps(doc, allow_nan=False, default=float))
-    return 0 if all(s["complete"] == s["runs"] for s in summary.values()) else 1
+    return finish("ardupilot_tracking", doc, summary, args.out, args.smoke, args.json)
 
 
 if __name__ == "__main__":

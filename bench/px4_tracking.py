@@ -359,6 +359,16 @@ def summary_rows(summary: dict[str, Any], controllers: list[str], keys: tuple[st
     return rows
 
 
+def finish(name: str, doc: dict[str, Any], summary: dict[str, Any], out: Path | None, smoke: bool,
+           as_json: bool) -> int:
+    """Write the result file, print it as JSON when asked; 0 when every flight completed."""
+    path = write_result(name, doc, out, smoke)
+    print(f"{name.removesuffix('_heavy')}: wrote {path}", file=sys.stderr)
+    if as_json:
+        print(json.dumps(doc, allow_nan=False, default=float))
+    return 0 if all(s["complete"] == s["runs"] for s in summary.values()) else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
@@ -425,11 +435,8 @@ def main(argv: list[str] | None = None) -> int:
                        ("truth_rms_m_spread", "range", "s"), ("max_tilt_deg", "tilt deg", ".1f"),
                        ("times_below_px4", "x below PX4", ".1f"), ("sim_vs_px4", "sim/PX4", ".2f")]),
           file=sys.stderr)
-    path = write_result("px4_tracking_heavy" if args.heavy else "px4_tracking", doc, args.out, args.smoke)
-    print(f"px4_tracking: wrote {path}", file=sys.stderr)
-    if args.json:
-        print(json.dumps(doc, allow_nan=False, default=float))
-    return 0 if all(s["complete"] == s["runs"] for s in summary.values()) else 1
+    return finish("px4_tracking_heavy" if args.heavy else "px4_tracking", doc, summary, args.out, args.smoke,
+                  args.json)
 
 
 if __name__ == "__main__":

@@ -49,8 +49,8 @@ class StackLayout:
     def ports_free(self, instance: int) -> bool:
         """Nothing else holds the ports instance ``instance`` would use."""
         udp = (self.api_port(instance),) + tuple(b + instance for b in self.bound_port_bases)
-        return all(_udp_port_free(p) for p in udp) and all(
-            _tcp_port_free(b + 10 * instance) for b in self.tcp_port_bases_10)
+        return all(_port_free(p) for p in udp) and all(
+            _port_free(b + 10 * instance, socket.SOCK_STREAM) for b in self.tcp_port_bases_10)
 
 
 # PX4's px4-rc.mavlink: offboard link 14580+i -> 14540+i, ground station 18570+i -> 14550, payload
@@ -83,17 +83,9 @@ def sitl_command(layout: StackLayout = PX4) -> list[str]:
     return argv
 
 
-def _udp_port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError:
-            return False
-    return True
-
-
-def _tcp_port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+def _port_free(port: int, kind: int = socket.SOCK_DGRAM) -> bool:
+    """Nothing holds ``port`` on any address (``kind``: UDP, or socket.SOCK_STREAM for TCP)."""
+    with socket.socket(socket.AF_INET, kind) as s:
         try:
             s.bind(("0.0.0.0", port))
         except OSError:

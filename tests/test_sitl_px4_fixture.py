@@ -29,7 +29,7 @@ def test_python_m_offboard_sitl_stops_px4_on_sigterm(tmp_path):
 
     import pytest
 
-    from offboard.sitl import PX4, _udp_port_free, sitl_command, SitlUnavailable
+    from offboard.sitl import PX4, _port_free, sitl_command, SitlUnavailable
     from waiting import until
     try:
         sitl_command(PX4)
@@ -44,10 +44,10 @@ def test_python_m_offboard_sitl_stops_px4_on_sigterm(tmp_path):
         assert until(lambda: "ready" in out.read_text(), 90.0, every_s=0.2, give_up=lambda: proc.poll() is not None), \
             out.read_text()
         instance = int(out.read_text().split("instance ")[1].split()[0])
-        assert not _udp_port_free(PX4.bound_port_bases[0] + instance)     # PX4 holds its offboard port
+        assert not _port_free(PX4.bound_port_bases[0] + instance)     # PX4 holds its offboard port
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0
-        assert until(lambda: _udp_port_free(PX4.bound_port_bases[0] + instance), 15.0)
+        assert until(lambda: _port_free(PX4.bound_port_bases[0] + instance), 15.0)
     finally:
         if proc.poll() is None:
             proc.kill()
