@@ -1,6 +1,7 @@
 """offboard on the real flight stack (PX4 SITL, SIH) with the LQI designs of configs/sih_quadx.toml,
 and sim_bridge's prediction of it: the same flight on both, the track RMS against the estimate
-within 0.5-1.5 of PX4's (the issue's target is +-30 %; see the test) (the [sim] table of the file is what makes sim_bridge behave like SIH)."""
+within 0.5-1.5 of PX4's (the issue's target is +-30 %: see the test; the [sim] table of the file
+is what makes sim_bridge behave like SIH)."""
 from __future__ import annotations
 
 import re
