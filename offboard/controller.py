@@ -198,8 +198,7 @@ class Controller:
         # Newtons -> the wire's normalised thrust: the file's rotor curve (REFERENCE.md) until
         # the flight stack's hover thrust is known (set_hover_thrust).
         self.thrust_per_n = 1.0 / self.max_collective_n
-        self.t_min_n = ccfg.min_thrust_frac * self.max_collective_n
-        self.t_max_n = ccfg.max_thrust_frac * self.max_collective_n
+        self._set_thrust_band()
         self.max_tilt_rad = math.radians(ccfg.max_tilt_deg)
         self.max_rate_rad_s = math.radians(ccfg.max_rate_dps)
         self.max_torques_n_m = max_torques(vehicle)
@@ -258,13 +257,7 @@ class Controller:
         K_old = self.K
         for name, value in staged.values.items():
             setattr(self, name, value)
-        ccfg = self.ccfg
-        if self.mode == "thrust-torque":
-            self.t_min_n = ccfg.min_thrust_frac * self.max_collective_n
-            self.t_max_n = ccfg.max_thrust_frac * self.max_collective_n
-        else:
-            self.t_min_n = ccfg.min_thrust_frac / self.thrust_per_n
-            self.t_max_n = ccfg.max_thrust_frac / self.thrust_per_n
+        self._set_thrust_band()
         ev = np.array(e)
         u_old = -(K_old @ ev)
         if self.has_integral:
@@ -353,9 +346,15 @@ class Controller:
         if not (math.isfinite(hover_thrust) and 0.0 < hover_thrust < 1.0):
             raise ValueError(f"hover thrust must be in (0, 1), got {hover_thrust}")
         self.thrust_per_n = hover_thrust / (self.m * self.g)
-        if self.mode != "thrust-torque":     # the limits stay fractions of the wire's range
-            self.t_min_n = self.ccfg.min_thrust_frac / self.thrust_per_n
-            self.t_max_n = self.ccfg.max_thrust_frac / self.thrust_per_n
+        self._set_thrust_band()
+
+    def _set_thrust_band(self) -> None:
+        """The collective band (N) of ccfg's thrust fractions: fractions of the vehicle's
+        maximum collective for thrust-torque setpoints, of the wire's normalised thrust range
+        (through thrust_per_n) for rates and attitude."""
+        per_n = 1.0 / self.max_collective_n if self.mode == "thrust-torque" else self.thrust_per_n
+        self.t_min_n = self.ccfg.min_thrust_frac / per_n
+        self.t_max_n = self.ccfg.max_thrust_frac / per_n
 
     def adopt_hover_thrust(self, hover_thrust: float) -> None:
         """The flight stack's own hover thrust (ArduCopter's MOT_THST_HOVER), before the flight:
