@@ -145,6 +145,24 @@ GROUND_PHASES = (Phase.PRESTREAM, Phase.ARM, Phase.OFFBOARD, Phase.TOUCHDOWN, Ph
 COMMANDING = (Phase.TAKEOFF, Phase.TRACK, Phase.LAND, Phase.TOUCHDOWN, Phase.DISARM)
 
 
+def mode_is_ours(stack: FlightStack, ph: Phase, handover: str | None, st: VehicleStatus) -> bool:
+    """Whether the vehicle's mode and arming in ``st`` are what phase ``ph`` expects (else the
+    vehicle or its pilot took over). ``handover`` is the landing handover's state (None,
+    "pending", "done", "refused")."""
+    if ph in (Phase.TOUCHDOWN, Phase.DISARM):
+        return True      # the vehicle may disarm by itself once it detects the landing
+    offboard, land = stack.offboard_mode, stack.land_mode
+    if ph is Phase.LAND and handover in ("pending", "done"):
+        if st.mode == land or not st.armed:
+            # Its land mode has it, or landed it and it disarmed itself. PX4 then goes back at once
+            # to the last mode a user asked for that allows arming (UserModeIntention::onDisarm):
+            # the HEARTBEAT after "Disarmed by landing" shows OFFBOARD, disarmed.
+            return True
+        if handover == "pending" and st.mode == offboard:
+            return True  # our handover to its land mode, asked and not yet shown
+    return st.mode == offboard and st.armed
+
+
 class Interrupt(Exception):
     """A second Ctrl-C: end at once."""
 
@@ -1014,14 +1032,7 @@ class Flight:
                                   "loop": loop}
 
     def _check_mode(self, st: VehicleStatus, ph: Phase) -> None:
-        if ph in (Phase.TOUCHDOWN, Phase.DISARM):
-            return      # the vehicle may disarm by itself once it detects the landing
-        offboard, land = self.stack.offboard_mode, self.stack.land_mode
-        if ph is Phase.LAND and (self._handover == "pending" and (st.mode == offboard and st.armed
-                                                                  or st.mode == land)
-                                 or self._handover == "done" and st.mode == land):
-            return      # our handover to its AUTO.LAND
-        if st.mode != offboard or not st.armed:
+        if not mode_is_ours(self.stack, ph, self._handover, st):
             raise _Stop(ExitReason.MODE_LOST,
                         f"the vehicle is now in {st.mode.name}, {'armed' if st.armed else 'disarmed'} "
                         f"during {ph.value}; not fighting it: stopped commanding")
@@ -1053,7 +1064,8 @@ class Flight:
                 return self._own_landing(f"the vehicle refused {self.stack.land_mode.name} ({res.describe()})")
             self._confirm_deadline = time.monotonic() + CONFIRM_TIMEOUT_S
         land = self.stack.land_mode
-        if st.mode == land:                 # (a quick vehicle may already have landed and disarmed)
+        if st.mode == land or not st.armed:     # a quick vehicle may already have landed and disarmed,
+            # and PX4 then shows the mode before its AUTO.LAND again (mode_is_ours)
             self._handover = "done"
             self._handover_wall = time.monotonic()
             self.result.touchdown["handover_height_m"] = float(self._home.position_ned_m[2] - s.state.position_ned_m[2])

@@ -42,6 +42,7 @@ class ArduCopterStack(FlightStack):
     """The PX4-like stack with ArduCopter's numbers and GUIDED_NOGPS rules (module docstring)."""
 
     autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
+    reverts_mode_on_disarm = False        # ArduCopter stays in LAND after it disarms there
 
     def __init__(self, vehicle, params: dict[str, float] | None = None, **kw):
         ours = dict(COPTER_PARAMS)
@@ -71,7 +72,7 @@ class ArduCopterStack(FlightStack):
             return DENIED
         self.failsafe = False
         self.failsafe_hold_until = None
-        self.set_mode(mode)
+        self._user_mode(mode)
         return ACCEPTED
 
     def command_arm(self, arm: bool, force: bool) -> int:

@@ -30,6 +30,9 @@ MODES = {
     "OFFBOARD": (6, 0),
 }
 MODE_BY_CODE = {v: k for k, v in MODES.items()}
+# Modes PX4 will not arm in (HealthAndArmingChecks::modePreventsArming) and the take-off it
+# treats alike: never the mode it goes back to on disarm.
+MODES_PREVENTING_ARMING = frozenset({"AUTO.TAKEOFF", "AUTO.RTL", "AUTO.LAND"})
 
 # MAV_RESULT
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
@@ -379,6 +382,7 @@ class FlightStack:
     """Modes, arming and failsafes on sim time; drives the plant's rotor commands."""
 
     autopilot = 12           # HEARTBEAT autopilot: MAV_AUTOPILOT_PX4 (sim_bridge.ardupilot_stack: 3)
+    reverts_mode_on_disarm = True    # PX4 goes back to the user's last armable mode on disarm
 
     def __init__(self, vehicle, params: dict[str, float] | None = None, control_rate_hz: float = DEFAULT_CONTROL_RATE_HZ,
                  max_tilt_rad: float = DEFAULT_MAX_TILT_RAD, max_rate_rad_s: float = DEFAULT_MAX_RATE_RAD_S):
@@ -389,6 +393,8 @@ class FlightStack:
         self.dt_s = 1.0 / control_rate_hz
         self.ctl = Cascade(vehicle, self.dt_s, max_tilt_rad, max_rate_rad_s)
         self.mode = "AUTO.LOITER"
+        self.mode_after_disarm = self.mode   # PX4's UserModeIntention::_nav_state_after_disarming
+        self.mode_by_user = True             # the mode is one a command asked for, not a failsafe's
         self.armed = False
         self.failsafe = False
         self.crashed = False
@@ -467,6 +473,7 @@ class FlightStack:
             self.hold_yaw = _yaw_of((e.qw, e.qx, e.qy, e.qz))
 
     def set_mode(self, mode: str, reason: str = "") -> None:
+        self.mode_by_user = False
         if mode != self.mode:
             self.mode = mode
             self.note(SEV_INFO, f"Mode {mode}{': ' + reason if reason else ''}")
@@ -474,6 +481,14 @@ class FlightStack:
             self._capture_hold()
         if mode == "AUTO.RTL":
             self.rtl_phase = "return"
+
+    def _user_mode(self, mode: str) -> None:
+        """A mode a user (a command) asked for. As PX4's UserModeIntention::change: one that allows
+        arming (not a land, return or take-off) becomes the mode the vehicle goes back to on disarm."""
+        self.set_mode(mode)
+        self.mode_by_user = True
+        if mode not in MODES_PREVENTING_ARMING:
+            self.mode_after_disarm = mode
 
     def _arm(self) -> None:
         self.armed = True
@@ -489,6 +504,12 @@ class FlightStack:
         self.failsafe_hold_until = None
         self.ctl.reset()
         self.note(SEV_INFO, f"Disarmed{': ' + why if why else ''}")
+        if self.reverts_mode_on_disarm and self.mode_by_user and self.mode != self.mode_after_disarm:
+            # PX4 (UserModeIntention::onDisarm): landed and disarmed in an AUTO.LAND it was asked
+            # for, its HEARTBEAT shows the mode asked before (OFFBOARD after an offboard flight),
+            # with no "Mode" text. After a failsafe's AUTO.LAND it stays (not seen on PX4 yet).
+            self.mode = self.mode_after_disarm
+            self._capture_hold()
 
     # --- commands ---------------------------------------------------------------------------
     def command_arm(self, arm: bool, force: bool) -> int:
@@ -534,7 +555,7 @@ class FlightStack:
             self.takeoff_down_m = -self.params["MIS_TAKEOFF_ALT"]
         self.failsafe = False
         self.failsafe_hold_until = None
-        self.set_mode(mode)
+        self._user_mode(mode)
         return ACCEPTED
 
     def command_takeoff(self, alt_amsl_m: float, home_alt_m: float) -> int:
@@ -545,15 +566,15 @@ class FlightStack:
         rel = max(alt_amsl_m - home_alt_m, min_rel) if math.isfinite(alt_amsl_m) else min_rel
         self.takeoff_down_m = -rel
         self.failsafe = False
-        self.set_mode("AUTO.TAKEOFF")
+        self._user_mode("AUTO.TAKEOFF")
         return ACCEPTED
 
     def command_land(self) -> int:
-        self.set_mode("AUTO.LAND")
+        self._user_mode("AUTO.LAND")
         return ACCEPTED
 
     def command_rtl(self) -> int:
-        self.set_mode("AUTO.RTL")
+        self._user_mode("AUTO.RTL")
         return ACCEPTED
 
     def set_param(self, name: str, value: float) -> bool:

@@ -138,3 +138,24 @@ def test_without_a_land_detector_offboard_lands_it_and_asks_to_disarm(tmp_path):
             for why in ("the estimate at the ground", "the descent stalled # m above the start by the estimate")]
     assert any(events(log_dir) in endings(middle, COMPLETE) for middle in ours)
     assert r.touchdown["disarm"] in ("accepted", "by the vehicle") and "handover_height_m" not in r.touchdown
+
+
+def test_a_vehicle_its_land_mode_disarmed_has_landed_whatever_mode_it_shows():
+    """PX4 disarms by landing in AUTO.LAND and its next HEARTBEAT says OFFBOARD, disarmed
+    (UserModeIntention::onDisarm; seen in a PX4 SITL ULog). A loaded loop that misses the
+    EXTENDED_SYS_STATE "on ground" in between read that as MODE_LOST (exit 9) after a good landing."""
+    from offboard.flight import Phase, mode_is_ours
+    from offboard.link import VehicleStatus
+    from offboard.link.px4 import PX4_STACK, RTL
+
+    def st(mode, armed):
+        return VehicleStatus(1, 1, mode, armed, 4, 0.0)
+    offboard_, land = PX4_STACK.offboard_mode, PX4_STACK.land_mode
+    assert mode_is_ours(PX4_STACK, Phase.LAND, "done", st(offboard_, False))
+    assert mode_is_ours(PX4_STACK, Phase.LAND, "done", st(land, True))
+    assert mode_is_ours(PX4_STACK, Phase.LAND, "pending", st(offboard_, True))
+    assert mode_is_ours(PX4_STACK, Phase.LAND, "pending", st(offboard_, False))   # a quick one
+    # Before the handover, or taken elsewhere while armed, it is not ours.
+    assert not mode_is_ours(PX4_STACK, Phase.LAND, None, st(offboard_, False))
+    assert not mode_is_ours(PX4_STACK, Phase.LAND, "done", st(RTL, True))
+    assert not mode_is_ours(PX4_STACK, Phase.TRACK, None, st(land, True))

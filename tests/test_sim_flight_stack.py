@@ -125,3 +125,31 @@ def test_hard_landing_is_a_crash_reported_and_disarmed():
     assert b.fs.command_arm(True, False) == 1                      # refused after a crash
     st = b.status(1.0)
     assert st.crashed and st.landed and st.position_ned_m[2] == 0.0
+
+
+def test_disarmed_after_its_land_mode_it_goes_back_to_the_mode_asked_before_as_px4():
+    """PX4 SITL, seen in its ULog (vehicle_status): nav_state 18 (AUTO.LAND) armed, then 14
+    (OFFBOARD) disarmed in the same update, at "Disarmed by landing" (UserModeIntention::onDisarm).
+    A failsafe's mode is not a user's: it changes nothing of that."""
+    v = load_config(ROOT / "configs" / "x500.toml").vehicle
+    fs = armed_offboard(v)
+    fs.landed, fs.has_flown = False, True
+    assert fs.command_land() == 0 and fs.mode == "AUTO.LAND"
+    said = len(fs.events)
+    fs.tick(BodyState(t_s=0.004), True, False)          # on the ground: "Landing detected"
+    fs.tick(BodyState(t_s=0.004 + fs.params["COM_DISARM_LAND"] + 0.01), True, False)
+    assert not fs.armed and fs.mode == "OFFBOARD"
+    assert [text for _, text in fs.events[said:]] == ["Landing detected", "Disarmed: landed"]
+
+
+def test_arducopter_stays_in_land_after_it_disarms_there():
+    from sim_bridge.ardupilot_stack import ArduCopterStack
+    fs = ArduCopterStack(load_config(ROOT / "configs" / "ardupilot_quad.toml").vehicle)
+    fs.estimator_ready = True
+    fs.tick(BodyState(), True, False)
+    assert fs.command_set_mode(1, 20, 0) == 0 and fs.command_arm(True, False) == 0
+    fs.landed, fs.has_flown = False, True
+    assert fs.command_set_mode(1, 9, 0) == 0
+    fs.tick(BodyState(t_s=0.004), True, False)
+    fs.tick(BodyState(t_s=0.004 + fs.params["COM_DISARM_LAND"] + 0.01), True, False)
+    assert not fs.armed and fs.mode == "AUTO.LAND"
