@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
             except subprocess.TimeoutExpired:
                 run.kill()
                 run.wait()
-        px4.stop()
+        px4.discard()
     in_force = []
     for line in events(log_dir, "param"):
         m = re.search(r"in force ([0-9.]+) ms after the request", line)

@@ -49,12 +49,15 @@ def _require(layout) -> None:
 
 
 @pytest.fixture
-def px4_sitl_factory():
+def px4_sitl_factory(tmp_path_factory):
+    """``start(params=None, instance=None)``: a fresh PX4 SITL, ready to arm, stopped after the
+    test. Its folder (ULogs, ``sitl.log``) is under pytest's basetemp, kept as pytest keeps those."""
     _require(PX4)
     started: list[SitlInstance] = []
 
     def start(params: dict | None = None, instance: int | None = None) -> SitlInstance:
-        inst = SitlInstance(PX4, instance=instance, params=params).start()
+        inst = SitlInstance(PX4, instance=instance, params=params,
+                            workdir=tmp_path_factory.mktemp("px4-sitl")).start()
         started.append(inst)
         try:
             inst.wait_ready()
@@ -78,14 +81,14 @@ ARDUPILOT_TEST_PARAMS = {"GUID_OPTIONS": 8}
 
 
 @pytest.fixture(scope="session")
-def ardupilot_sitl() -> SitlInstance:
+def ardupilot_sitl(tmp_path_factory) -> SitlInstance:
     """One ArduCopter SITL (``OFFBOARD_ARDUPILOT_SITL``, GUID_OPTIONS = 8) for the whole session
     (an xdist worker's): it needs about 24 s before it will arm, so its tests share it, each
     leaving it landed and disarmed (and its parameters as they found them). Its instance is
     claimed by lock as the PX4 fixture's are; it is ready once its pre-arm checks pass and it
     streams a local position."""
     _require(ARDUPILOT)
-    inst = SitlInstance(ARDUPILOT, params=ARDUPILOT_TEST_PARAMS).start()
+    inst = SitlInstance(ARDUPILOT, params=ARDUPILOT_TEST_PARAMS, workdir=tmp_path_factory.mktemp("ardupilot-sitl")).start()
     try:
         inst.wait_ready()
     except BaseException:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import fcntl
 import os
 import shlex
+import shutil
 import signal
 import socket
 import subprocess
@@ -143,15 +144,22 @@ class SitlInstance:
     """One running SITL vehicle: ``connection`` (for offboard), ``workdir``, ``log_path``,
     ``ulogs()``; ``stop()`` sends SIGTERM to its PID (SIGKILL after ``stop_timeout_s``).
 
+    Without ``workdir`` it runs in a temporary folder that leaving the ``with`` block (or
+    ``discard()``) deletes, its ULogs with it, unless ``keep_workdir``; a ``workdir`` given is the
+    caller's and stays. ``stop()`` alone keeps the folder: PX4 completes its ULog as it exits.
     Use as a context manager, or call ``start()`` / ``stop()``."""
 
     def __init__(self, layout: StackLayout = PX4, instance: int | None = None, workdir: str | Path | None = None,
-                 params: dict[str, float | int | str] | None = None, command: list[str] | None = None):
+                 params: dict[str, float | int | str] | None = None, command: list[str] | None = None,
+                 keep_workdir: bool = False):
         self.layout = layout
         self.command = command if command is not None else sitl_command(layout)
         self.params = dict(params or {})
         self._want_instance = instance
         self._workdir_arg = workdir
+        # A PX4 folder is 10-20 MB: a test session or a benchmark that left each one in /tmp
+        # filled it by gigabytes.
+        self._remove_workdir = workdir is None and not keep_workdir
         self.instance: int | None = None
         self.workdir: Path | None = None
         self.proc: subprocess.Popen | None = None
@@ -243,17 +251,24 @@ class SitlInstance:
             self._lock = None
         return self.proc.returncode if self.proc is not None else None
 
+    def discard(self) -> None:
+        """Stop it and delete the temporary folder it made (nothing when the folder was given or
+        ``keep_workdir``)."""
+        self.stop()
+        if self._remove_workdir and self.workdir is not None:
+            shutil.rmtree(self.workdir, ignore_errors=True)
+
     def __enter__(self) -> "SitlInstance":
         self.start()
         try:
             self.wait_ready()
         except BaseException:
-            self.stop()
+            self.discard()
             raise
         return self
 
     def __exit__(self, *exc) -> None:
-        self.stop()
+        self.discard()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -272,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, on_sigterm)
     try:
-        with SitlInstance(PX4, instance=a.i, params=params) as sitl:
+        with SitlInstance(PX4, instance=a.i, params=params, keep_workdir=True) as sitl:
             print(f"px4 instance {sitl.instance} ready: --connect {sitl.connection}  folder {sitl.workdir}", flush=True)
             sitl.proc.wait()
     except SitlUnavailable as e:

@@ -51,3 +51,29 @@ def test_python_m_offboard_sitl_stops_px4_on_sigterm(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+        said = out.read_text()
+        if "folder " in said:      # the command keeps its folder for its user; the test does not
+            import shutil
+            shutil.rmtree(said.split("folder ")[1].split()[0], ignore_errors=True)
+
+
+def test_a_sitl_leaves_no_temporary_folder_behind_unless_asked(tmp_path):
+    """A PX4 folder is 10-20 MB: each one a test or a benchmark left in /tmp added up to gigabytes.
+    The folder it made goes with the ``with`` block; ``keep_workdir`` or a folder given stays."""
+    from offboard.sitl import PX4, SitlInstance
+    stand_in = ["sh", "-c", "sleep 30", "stand-in"]        # takes -i/-w as $1..: no PX4 needed
+    made = SitlInstance(PX4, command=stand_in).start()
+    folder = made.workdir
+    assert folder.is_dir() and (folder / "sitl.log").exists()
+    made.stop()
+    assert folder.is_dir()                                   # stopped: its ULogs can still be read
+    made.discard()
+    assert not folder.exists()
+    kept = SitlInstance(PX4, command=stand_in, keep_workdir=True).start()
+    kept.discard()
+    assert kept.workdir.is_dir()
+    given = SitlInstance(PX4, command=stand_in, workdir=tmp_path / "px4").start()
+    given.discard()
+    assert (tmp_path / "px4" / "sitl.log").exists()
+    import shutil
+    shutil.rmtree(kept.workdir)
