@@ -142,13 +142,13 @@ class FaultRelay:
                 ready, _, _ = select.select(socks, [], [], timeout)
             except (OSError, ValueError):
                 return
-            now = time.monotonic()
             for s in ready:
                 while True:  # drain the socket: a burst must not overflow its buffer
                     try:
                         data, addr = s.recvfrom(65535)
                     except OSError:
                         break
+                    now = time.monotonic()      # each datagram its own time: a long drain does not stretch a cut
                     if s is self.vehicle_sock:
                         self._vehicle_addr = addr
                         self._schedule(now, data, self.client_sock, self.client_addr, self.to_client,

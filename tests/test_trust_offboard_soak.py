@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -102,11 +103,14 @@ def _proc_figures(pid: int) -> tuple[int, int]:
 
 
 def _faults(relay: FaultRelay, stop: threading.Event, counts: dict) -> None:
-    """Every 0.4 s of wall time: a 0.1 s cut, or 0.2 s of 5 % loss each way. Wall time, short:
+    """Every 0.3-0.5 s of wall time: a 0.1 s cut, or 0.2 s of 5 % loss each way. Wall time, short:
     lockstep flies as fast as the loop goes (24 s of flight in about 2.5 s here), and every
-    flight must meet both kinds."""
+    flight must meet both kinds. The spacing is drawn, not fixed: every 0.4 s made a cut each
+    1.0 s, in step with the vehicle's 1 Hz HEARTBEAT; on a loaded machine the relay took each
+    HEARTBEAT inside a cut, six in a row, and the flight ended VEHICLE_LOST (exit 6)."""
+    rng = random.Random(5)
     k = 0
-    while not stop.wait(0.4):
+    while not stop.wait(rng.uniform(0.3, 0.5)):
         k += 1
         if k % 2:
             relay.cut(0.1)
