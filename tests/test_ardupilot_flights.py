@@ -26,7 +26,9 @@ from waiting import until
 ROOT = Path(__file__).resolve().parents[1]
 OFFBOARD_CMD = [sys.executable, "-m", "offboard"]
 SHORT_FIGURE8 = "{ period_s = 10.0, length_m = 3.0, width_m = 1.5, ramp_s = 2.0 }"   # ~7 deg of tilt
-pytestmark = pytest.mark.timeout(300)     # the first test waits for the vehicle's boot too
+# The first test waits for the vehicle's boot too; one worker runs them all, on its one ArduCopter
+# (ardupilot_sitl, taken through getfixturevalue, which tests/conftest.py cannot see).
+pytestmark = [pytest.mark.timeout(300), pytest.mark.xdist_group("test_ardupilot_flights")]
 
 
 def copter_config(tmp_path: Path) -> Path:
