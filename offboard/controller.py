@@ -225,6 +225,9 @@ class Controller:
         if ccfg.hover_thrust_estimate and mode != "thrust-torque":
             self.hover_estimator = HoverThrustEstimator(self.m * self.g * self.thrust_per_n, self.g, self.kv_m)
         self._last_sent = None              # (thrust N, vertical part of the normalised thrust)
+        # False while the vehicle flies itself (its own land mode after a handover): what we send
+        # is not what it flies, and the hover thrust must not be learnt from it.
+        self.hover_learning = True
         self._ground_down_m = None          # down (m) of the ground, when the flight started there
         self._ground_pending = False
         self._last = None
@@ -384,6 +387,7 @@ class Controller:
         self._integral = [0.0, 0.0, 0.0, 0.0]
         self.conditioner.reset()
         self._last_sent = None          # the hover-thrust estimate itself is kept: it is the vehicle's
+        self.hover_learning = True
         self._ground_pending = bool(on_ground)
         self._ground_down_m = None
 
@@ -517,8 +521,9 @@ class Controller:
     def _learn_hover_thrust(self, down_m: float, vd_m_s: float, dt_s: float, ground_down_m: float | None) -> None:
         """One step of the hover-thrust estimate from the last thrust sent and the climb rate;
         only in the air (PX4 waits for its land detector): on the legs the thrust holds nothing
-        up and the filter would learn a hover thrust of zero."""
-        if self._last_sent is not None and dt_s > 0.0 and (
+        up and the filter would learn a hover thrust of zero. Not while the vehicle flies itself
+        (``hover_learning`` False: it ignores the thrust sent, and the filter would run to its bound)."""
+        if self._last_sent is not None and dt_s > 0.0 and self.hover_learning and (
                 ground_down_m is None or down_m < ground_down_m - AIRBORNE_HEIGHT_M):
             self._remap_thrust(self.hover_estimator.update(self._last_sent[1], vd_m_s, dt_s))
 

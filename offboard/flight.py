@@ -18,7 +18,8 @@ Sequence (each step checks the COMMAND_ACK *and* what the next HEARTBEAT says):
 The vehicle's flight stack (:mod:`offboard.link.stack`, from its HEARTBEAT) names the modes
 and the order. ArduCopter (:mod:`offboard.link.ardupilot`): its parameters read first (GUID_OPTIONS
 checked, the hover thrust taken from MOT_THST_HOVER); then 4 before 3, GUIDED_NOGPS on the ground,
-then arming in it; its LAND mode lands and disarms it.
+then arming in it; its LAND mode lands and disarms it. PX4 (:mod:`offboard.link.px4`): its
+MPC_THR_HOVER read first (the hover thrust newtons map through).
 
 Before the prestream the vehicle's AUTOPILOT_VERSION decides whether it takes the output mode
 (refused before arming if not), and its event metadata is fetched so its EVENTs reach the console
@@ -584,8 +585,8 @@ class Flight:
             raise _Stop(ExitReason.REFUSED, f"refused before arming: {why}")
 
     def _preflight(self) -> None:
-        """The parameters the flight depends on (the stack's :attr:`~FlightStack.preflight_params`,
-        none for PX4), fixed when asked (``fix_params``); refused before arming when they do not
+        """The parameters the flight depends on (the stack's :attr:`~FlightStack.preflight_params`:
+        ArduCopter's GUIDED options and hover thrust, PX4's MPC_THR_HOVER), fixed when asked (``fix_params``); refused before arming when they do not
         fit; the hover thrust and the angle boost taken from them."""
         stack = self.stack
         if not stack.preflight_params:
@@ -878,6 +879,7 @@ class Flight:
         if self._handover is None and self._hand_over_landing and (
                 s.vehicle_time_s - self._phase_t0 >= self._land_path.duration_s):
             self._handover = "pending"
+            self.controller.hover_learning = False      # its AUTO.LAND flies, not our thrust
             self._ask(self.link.land, 2)
             return None
         if self._handover == "pending":
@@ -1079,6 +1081,7 @@ class Flight:
     def _own_landing(self, why: str) -> Phase:
         """The handover failed (``why``): land under our control from here into the ground."""
         self._handover = "refused"
+        self.controller.hover_learning = True
         self._say("warning", f"{why}: landing under offboard's control")
         ground = float(self._home.position_ned_m[2]) + LAND_BELOW_GROUND_M
         self._land_path = traj_mod.land(self._ref.position_ned_m, ground, self.fc.land_speed_m_s, self._ref.yaw_rad)

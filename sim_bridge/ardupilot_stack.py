@@ -42,6 +42,7 @@ class ArduCopterStack(FlightStack):
     """The PX4-like stack with ArduCopter's numbers and GUIDED_NOGPS rules (module docstring)."""
 
     autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
+    hover_thrust_param = None                 # MOT_THST_HOVER, set in __init__
 
     def __init__(self, vehicle, params: dict[str, float] | None = None, **kw):
         ours = dict(COPTER_PARAMS)

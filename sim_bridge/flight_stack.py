@@ -56,6 +56,7 @@ PARAM_DEFAULTS: dict[str, float] = {
     "SIM_EST_SETTLE_T": 1.0,
 }
 INT_PARAMS = frozenset({"COM_OBL_RC_ACT"})
+HOVER_THRUST_PARAM = "MPC_THR_HOVER"
 OBL_ACTIONS = (3, 4, 5)
 # A stream counts as live when the newest setpoint is younger than this (PX4: faster than 2 Hz).
 STREAM_FRESH_S = 0.5
@@ -379,6 +380,9 @@ class FlightStack:
     """Modes, arming and failsafes on sim time; drives the plant's rotor commands."""
 
     autopilot = 12           # HEARTBEAT autopilot: MAV_AUTOPILOT_PX4 (sim_bridge.ardupilot_stack: 3)
+    # PX4's hover-thrust parameter, served as the vehicle file's hover unless [sim.params] sets it
+    # (the file's figure, as a user sets MPC_THR_HOVER; [sim] mass_scale etc. make it wrong).
+    hover_thrust_param: str | None = HOVER_THRUST_PARAM
 
     def __init__(self, vehicle, params: dict[str, float] | None = None, control_rate_hz: float = DEFAULT_CONTROL_RATE_HZ,
                  max_tilt_rad: float = DEFAULT_MAX_TILT_RAD, max_rate_rad_s: float = DEFAULT_MAX_RATE_RAD_S):
@@ -388,6 +392,8 @@ class FlightStack:
             self.params.update(params)
         self.dt_s = 1.0 / control_rate_hz
         self.ctl = Cascade(vehicle, self.dt_s, max_tilt_rad, max_rate_rad_s)
+        if self.hover_thrust_param and self.hover_thrust_param not in self.params:
+            self.params[self.hover_thrust_param] = round(self.ctl.mass_kg * self.ctl.g / self.ctl.max_collective_n, 4)
         self.mode = "AUTO.LOITER"
         self.armed = False
         self.failsafe = False

@@ -36,7 +36,7 @@ import numpy as np
 from offboard.config import ConfigError, all_positive, in_range, key, non_negative, parse_table, positive
 
 from .ardupilot_stack import COPTER_PARAMS
-from .flight_stack import DEFAULT_CONTROL_RATE_HZ, PARAM_DEFAULTS
+from .flight_stack import DEFAULT_CONTROL_RATE_HZ, HOVER_THRUST_PARAM, PARAM_DEFAULTS
 from .plant import CRASH_TILT_DEG, EstimateParams, PlantParams, plant_params_from_vehicle
 
 
@@ -55,9 +55,9 @@ COPTER_PARAM_NAMES = frozenset(COPTER_PARAMS) | {"MOT_THST_HOVER"}
 def _params(path: Path, full: str, raw: Any) -> dict[str, float]:
     params: dict[str, float] = {}
     for name, value in (raw or {}).items():
-        if name not in PARAM_DEFAULTS and name not in COPTER_PARAM_NAMES:
+        if name not in PARAM_DEFAULTS and name not in COPTER_PARAM_NAMES and name != HOVER_THRUST_PARAM:
             raise ConfigError(path, f"{full}.{name}",
-                              f"unknown parameter (known: {', '.join(sorted(PARAM_DEFAULTS))}; with "
+                              f"unknown parameter (known: {', '.join(sorted({*PARAM_DEFAULTS, HOVER_THRUST_PARAM}))}; with "
                               f"--flight-stack ardupilot also {', '.join(sorted(COPTER_PARAM_NAMES))})")
         if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
             raise ConfigError(path, f"{full}.{name}", f"must be a finite number, got {value!r}")

@@ -31,7 +31,16 @@ def test_modes_decode_and_encode_per_stack():
     assert PX4_LAND.do_set_mode_params == (4.0, 6.0) and Px4Mode(4, 6).name == "AUTO.LAND"
     assert ARDUCOPTER.offboard_mode == GUIDED_NOGPS and ARDUCOPTER.land_mode == LAND
     assert ARDUCOPTER.mode_before_arming and ARDUCOPTER.disarms_after_landing and not ARDUCOPTER.has_events
-    assert not PX4_STACK.mode_before_arming and PX4_STACK.has_events and PX4_STACK.preflight_params == ()
+    assert not PX4_STACK.mode_before_arming and PX4_STACK.has_events and PX4_STACK.preflight_params == ("MPC_THR_HOVER",)
+
+
+def test_px4_hover_thrust_comes_from_mpc_thr_hover():
+    pre = PX4_STACK.preflight({"MPC_THR_HOVER": 0.55}, "rates")
+    assert pre.refusal is None and pre.hover_thrust == 0.55 and not pre.cancel_angle_boost and pre.notes == ()
+    for bad in (None, 0.0, 1.0):           # not served, or not a hover thrust: the file's rotor curve
+        pre = PX4_STACK.preflight({"MPC_THR_HOVER": bad}, "attitude")
+        assert pre.refusal is None and pre.hover_thrust is None and "MPC_THR_HOVER" in pre.notes[0]
+    assert any("MPC_THR_HOVER" in n for n in PX4_STACK.readiness({"MPC_THR_HOVER": 0.5})[1])
 
 
 def test_output_modes_arducopter_takes():

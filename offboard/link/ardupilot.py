@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .stack import FlightStack, Preflight
+from .stack import FlightStack, Preflight, hover_thrust_from
 
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 
@@ -38,7 +38,6 @@ MODE_NAMES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 
 GUID_OPTIONS_THRUST = 8
 # ACK results of an arm command while its pre-arm checks do not pass yet (they pass ~24 s after boot).
 ACK_TEMPORARILY_REJECTED, ACK_FAILED = 1, 4
-HOVER_THRUST_BOUNDS = (0.05, 0.95)
 # In --mode rates a dead controller's last body rates keep turning the vehicle for GUID_TIMEOUT:
 # longer than this (s) is warned about before arming.
 RATES_GUID_TIMEOUT_S = 0.5
@@ -117,11 +116,8 @@ class ArduCopterStack(FlightStack):
 
     def preflight(self, values: dict[str, float | None], mode: str) -> Preflight:
         refusal = guid_options_refusal(values.get("GUID_OPTIONS"))
-        hover = values.get("MOT_THST_HOVER")
-        notes = []
-        if hover is not None and not HOVER_THRUST_BOUNDS[0] < hover < HOVER_THRUST_BOUNDS[1]:
-            notes.append(f"MOT_THST_HOVER {hover:g} is outside {HOVER_THRUST_BOUNDS}: using the vehicle file's rotor curve")
-            hover = None
+        hover, hover_notes = hover_thrust_from("MOT_THST_HOVER", values.get("MOT_THST_HOVER"))
+        notes = list(hover_notes)
         boost = values.get("ATC_ANGLE_BOOST")
         timeout = values.get("GUID_TIMEOUT")
         warnings = []

@@ -184,14 +184,17 @@ def output_modes_taken(autopilot: int, capabilities: int) -> dict[str, bool]:
 
 # --- PX4 as a flight stack (offboard.link.stack) ---------------------------------------------------------
 
-from .stack import FlightStack  # noqa: E402
+from .stack import FlightStack, Preflight, hover_thrust_from  # noqa: E402
 
 RCL_EXCEPT_OFFBOARD = 4         # COM_RCL_EXCEPT bit 2: an RC loss in OFFBOARD is not a failsafe
 
 
 class Px4Stack(FlightStack):
     """PX4: arm, then OFFBOARD (setpoints must already stream); AUTO.LAND lands, offboard asks
-    for the disarm; EVENTs in words from its metadata; COM_OF_LOSS_T decides the offboard loss."""
+    for the disarm; EVENTs in words from its metadata; COM_OF_LOSS_T decides the offboard loss.
+    MPC_THR_HOVER, read before arming, is the hover thrust newtons map through (PX4's own
+    position controller maps acceleration to thrust through it, or through its hover-thrust
+    estimate, which MAVLink does not carry)."""
 
     name = "PX4"
     autopilot = MAV_AUTOPILOT_PX4
@@ -207,7 +210,9 @@ class Px4Stack(FlightStack):
         "COM_RCL_EXCEPT": "bit 2 (4): an RC loss in OFFBOARD is not a failsafe",
         "COM_RC_IN_MODE": "RC input (4: none, the companion alone)",
         "COM_DISARM_PRFLT": "s armed on the ground before it disarms by itself",
+        "MPC_THR_HOVER": "normalised thrust that hovers (its position controller's; offboard maps newtons through it)",
     }
+    preflight_params = ("MPC_THR_HOVER",)
     setpoint_loss = "after COM_OF_LOSS_T s without setpoints, the COM_OBL_RC_ACT failsafe"
 
     def decode_mode(self, custom_mode: int) -> Px4Mode:
@@ -219,8 +224,15 @@ class Px4Stack(FlightStack):
             return None
         return mode_refusal(mode, capabilities, MAV_AUTOPILOT_PX4 if autopilot is None else autopilot, version)
 
+    def preflight(self, values: dict[str, float | None], mode: str) -> Preflight:
+        hover, notes = hover_thrust_from("MPC_THR_HOVER", values.get("MPC_THR_HOVER"))
+        return Preflight(hover_thrust=hover, notes=notes)
+
     def readiness(self, values: dict[str, float | None]) -> tuple[list[str], list[str]]:
         notes = []
+        if values.get("MPC_THR_HOVER") is not None:
+            notes.append(f"hover thrust {values['MPC_THR_HOVER']:.3f} (MPC_THR_HOVER): offboard maps newtons to "
+                         "PX4's normalised thrust through it")
         loss = values.get("COM_OF_LOSS_T")
         if loss is not None:
             notes.append(f"offboard loss: after {loss:g} s without setpoints the vehicle's own failsafe acts"

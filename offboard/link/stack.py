@@ -14,6 +14,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
+# A hover thrust a stack reports outside this (normalised) is not believed: the vehicle file's
+# rotor curve is used instead.
+HOVER_THRUST_BOUNDS = (0.05, 0.95)
+
+
+def hover_thrust_from(name: str, value: float | None) -> tuple[float | None, tuple[str, ...]]:
+    """A stack's hover-thrust parameter ``name`` (None: not served) as the hover thrust to map
+    newtons through (None: the vehicle file's rotor curve), with a note when it is not used."""
+    if value is None:
+        return None, (f"{name} not served: newtons map to thrust by the vehicle file's rotor curve",)
+    if not HOVER_THRUST_BOUNDS[0] < value < HOVER_THRUST_BOUNDS[1]:
+        return None, (f"{name} {value:g} is outside {HOVER_THRUST_BOUNDS}: using the vehicle file's rotor curve",)
+    return value, ()
+
 
 class FlightMode(Protocol):
     """A flight mode of one stack: what HEARTBEAT.custom_mode decodes to."""
@@ -69,7 +83,7 @@ class FlightStack:
     arm_not_yet_results: ClassVar[frozenset[int]] = frozenset({1})     # TEMPORARILY_REJECTED
     #: The parameters that matter to an offboard flight, with why (offboard check reads them).
     params: ClassVar[dict[str, str]] = {}
-    #: The ones a flight reads before arming (:meth:`preflight`); none for PX4.
+    #: The ones a flight reads before arming (:meth:`preflight`).
     preflight_params: ClassVar[tuple[str, ...]] = ()
     #: What the stack does when setpoints stop (words, for offboard check and the docs).
     setpoint_loss: ClassVar[str] = ""
