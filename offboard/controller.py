@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -63,6 +64,9 @@ INTEGRAL_YAW_RAD = 0.5              # equivalent yaw error
 AIRBORNE_HEIGHT_M = 0.5
 # Below this height (m) above the ground the horizontal errors are not fed back (level lift-off).
 LIFTOFF_HEIGHT_M = 0.1
+# Steps of integration kept for a reset its counter names late (estimate.RESET_WINDOW_S at up to
+# 1 kHz).
+RESET_HISTORY_STEPS = 320
 # Relative difference at which a limited command counts as saturated.
 SAT_TOL = 1e-9
 # A gain swap in flight (Controller.stage): what the new integrators cannot take of the command's
@@ -228,6 +232,7 @@ class Controller:
         # False while the vehicle flies itself (its own land mode after a handover): what we send
         # is not what it flies, and the hover thrust must not be learnt from it.
         self.hover_learning = True
+        self._integrated_s: deque[tuple[float, float, float]] = deque(maxlen=RESET_HISTORY_STEPS)
         self._ground_down_m = None          # down (m) of the ground, when the flight started there
         self._ground_pending = False
         self._last = None
@@ -386,6 +391,7 @@ class Controller:
         self._blend = None
         self._integral = [0.0, 0.0, 0.0, 0.0]
         self.conditioner.reset()
+        self._integrated_s.clear()
         self._last_sent = None          # the hover-thrust estimate itself is kept: it is the vehicle's
         self.hover_learning = True
         self._ground_pending = bool(on_ground)
@@ -434,13 +440,26 @@ class Controller:
         ground = self._ground_down_m
         if self.hover_estimator is not None:
             self._learn_hover_thrust(z, vz, dt_s, ground)
-        vx, vy, vz, jump = self.conditioner.update(x, y, z, vx, vy, vz, dt_s)
+        vx, vy, vz, jump = self.conditioner.update(x, y, z, vx, vy, vz, dt_s, state.estimate_resets)
         off = self.ref_offset_m
         if jump is not None:
             # An estimator reset: the vehicle did not move, its estimate did; so does the path.
             off[0] += jump[0]
             off[1] += jump[1]
             off[2] += jump[2]
+            age = self.conditioner.jump_age_s
+            if age > 0.0:
+                # Known late (its counter came after it): what the integrators took of the jump
+                # meanwhile is taken back, so they hold the force they held before it.
+                h_s = z_s = 0.0
+                for dt, h, zi in reversed(self._integrated_s):
+                    if age <= 1e-9:
+                        break
+                    age -= dt
+                    h_s, z_s = h_s + h, z_s + zi
+                I, lim = self._integral, self._integral_bounds
+                for i, d in enumerate((jump[0] * h_s, jump[1] * h_s, jump[2] * z_s)):
+                    I[i] = min(max(I[i] - d, -lim[i]), lim[i])
         xr, yr, zr = xr + off[0], yr + off[1], zr + off[2]
 
         # World -> heading frame of the current yaw: (forward, right) = Rz(psi)^T (north, east).
@@ -515,6 +534,10 @@ class Controller:
         if integrating:
             # World-frame errors (the integrals are world-frame); none sideways while lifting off.
             self._integrate((0.0, 0.0) if lifting_off else (dxn, dyn), ez, e_psi, dt_s)
+        # How long each recent step integrated (sideways, down): a reset known late takes its
+        # jump back out of the integrators over those.
+        self._integrated_s.append((dt_s, dt_s if integrating and not lifting_off else 0.0,
+                                   dt_s if integrating else 0.0))
         self._last = _LastStep(e, command, u, values, ff, thrust_sat, att_sat, clamped, integrating, tuple(I))
         return setpoint
 

@@ -34,6 +34,9 @@ class VehicleState(NamedTuple):
     rates_frd_rad_s: tuple[float, float, float]            # p, q, r
     attitude_age_s: float = 0.0
     position_age_s: float = 0.0
+    # The estimator's count of its own resets (ODOMETRY reset_counter, PX4's EKF2); 0 when the
+    # vehicle does not send it. A change says the position may jump without the vehicle moving.
+    estimate_resets: int = 0
 
     @property
     def euler_rad(self) -> tuple[float, float, float]:

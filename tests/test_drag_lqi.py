@@ -138,6 +138,72 @@ def test_an_estimator_reset_moves_the_reference_not_the_vehicle():
     assert dict(zip(later.error_names, later.error))["y"] == pytest.approx(0.0, abs=1e-9)
 
 
+def _hover_flight(c, n, dt=0.008, y=0.0, counter=0, v=0.3, bias=0.1):
+    """n samples of a flight north at v m/s (reported velocity off by ``bias``) through the
+    conditioner ``c``, the estimate ``y`` m east; the jumps it returned."""
+    jumps = []
+    for _ in range(n):
+        c.t += dt
+        out = c.update(v * c.t, y, -2.0, v + bias, 0.0, 0.0, dt, counter)
+        if out[3] is not None:
+            jumps.append((out[3], c.jump_age_s))
+    return jumps
+
+
+@pytest.mark.parametrize("order", ["counter_after_jump", "counter_before_jump"])
+def test_a_reset_counter_makes_a_small_jump_a_reset(order):
+    """0.2 m (below estimate_jump_m) is flown as a move, unless the estimator's reset counter
+    changed around it: then it is the reset's jump, whichever of the two streams came first, and
+    the velocity-bias filter does not take the jump as a velocity."""
+    c = EstimateConditioner(velocity_bias_tau_s=0.3, jump_m=0.5)
+    c.t = 0.0
+    assert _hover_flight(c, 300, counter=11) == []
+    bias = list(c.bias)
+    if order == "counter_after_jump":       # LOCAL_POSITION_NED jumped, ODOMETRY says so 5 samples on
+        assert _hover_flight(c, 1, y=0.2, counter=11) == []
+        assert _hover_flight(c, 4, y=0.2, counter=11) == []
+        (jump, age), = _hover_flight(c, 1, y=0.2, counter=12)
+        assert age == pytest.approx(5 * 0.008)
+    else:                                   # ODOMETRY first, the position's jump 3 samples later
+        assert _hover_flight(c, 3, counter=12) == []
+        (jump, age), = _hover_flight(c, 1, y=0.2, counter=12)
+        assert age == 0.0
+    assert jump[1] == pytest.approx(0.2, abs=1e-6) and abs(jump[0]) < 0.01 and c.resets == 1
+    assert np.allclose(c.bias, bias, atol=0.01)          # the jump did not kick the velocity bias
+    assert _hover_flight(c, 100, y=0.2, counter=12) == []   # and nothing more is taken as one
+    # Without a counter change the same 0.2 m is not a reset.
+    plain = EstimateConditioner(velocity_bias_tau_s=0.3, jump_m=0.5)
+    plain.t = 0.0
+    _hover_flight(plain, 300, counter=11)
+    assert _hover_flight(plain, 50, y=0.2, counter=11) == [] and plain.resets == 0
+
+
+def test_a_late_reset_counter_takes_the_jump_back_from_the_integrators():
+    ccfg = dataclasses.replace(SIH.controller, velocity_bias_tau_s=0.0)
+    ref = Reference(np.array([0.0, 0.0, -2.0]), np.zeros(3), np.zeros(3), 0.0)
+
+    def fly(states):
+        ctl = Controller(design(SIH.vehicle, ccfg, "rates"), SIH.vehicle, ccfg, "rates")
+        for pos, counter in states:
+            info = ctl.step(_state(pos, (0.0, 0.0, 0.0))._replace(estimate_resets=counter), ref, 0.008)[1]
+        return ctl, info
+
+    before = [((0.05, 0.0, -2.0), 3)] * 10
+    ctl, info = fly(before + [((0.05, 0.2, -2.0), 3)] * 4 + [((0.05, 0.2, -2.0), 4)])
+    calm, calm_info = fly(before + [((0.05, 0.0, -2.0), 3)] * 5)
+    assert ctl.conditioner.resets == 1 and ctl.ref_offset_m[1] == pytest.approx(0.2)
+    # Re-anchored: the error and the sideways integrator are those of the flight without the
+    # jump; the x integrator only missed the steps the jump's command saturated (5 x 8 ms of 5 cm).
+    assert ctl.integral[1] == pytest.approx(calm.integral[1], abs=1e-12)
+    assert abs(ctl.integral[0] - calm.integral[0]) <= 5 * 0.008 * 0.05 + 1e-12
+    plain = [i for i, n in enumerate(info.error_names) if not n.startswith("int_")]
+    assert np.allclose(info.error[plain], calm_info.error[plain], atol=1e-9)
+    assert np.allclose(info.command, calm_info.command, atol=0.05)
+    # Unknown as a reset (no counter change), the same 0.2 m stays a 0.2 m error.
+    kicked, kicked_info = fly(before + [((0.05, 0.2, -2.0), 3)] * 5)
+    assert dict(zip(kicked_info.error_names, kicked_info.error))["y"] == pytest.approx(0.2)
+
+
 @pytest.mark.parametrize("mode", ["rates", "attitude"])
 def test_hover_thrust_maps_newtons_through_the_hover_point(mode):
     ctl = Controller(design(SIH.vehicle, SIH.controller, mode), SIH.vehicle, SIH.controller, mode)

@@ -230,6 +230,7 @@ class OdometryVehicle:
                                                source_component=1, dialect="common")
         self.q = [math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)]
         self.vel_body = vel_body
+        self.reset_counter = 0          # the estimator's resets, as PX4's EKF2 counts them
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._tx, daemon=True)
         self._t.start()
@@ -242,7 +243,8 @@ class OdometryVehicle:
                 self.conn.mav.heartbeat_send(2, 12, 1, 0, 3)
                 next_hb = now + 0.5
             self.conn.mav.odometry_send(int((now - t0) * 1e6), 1, 12, 4.0, -2.0, -1.5, self.q,
-                                        *self.vel_body, 0.01, 0.02, 0.03, [math.nan] * 21, [math.nan] * 21, 0, 0, 100)
+                                        *self.vel_body, 0.01, 0.02, 0.03, [math.nan] * 21, [math.nan] * 21,
+                                        self.reset_counter, 0, 100)
             time.sleep(0.01)
 
     def close(self):
@@ -266,6 +268,9 @@ def test_odometry_alone_gives_the_state_with_body_velocity_turned_to_ned():
         np.testing.assert_allclose(s.state.rates_frd_rad_s, [0.01, 0.02, 0.03], rtol=1e-6)
         assert s.state.euler_rad[2] == pytest.approx(math.pi / 2, abs=1e-6)
         assert link.counters.by_type.get("rx.ODOMETRY", 0) > 0
+        assert s.state.estimate_resets == 0
+        vehicle.reset_counter = 7       # EKF2 reset: the counter reaches the state the controller sees
+        assert until(lambda: (n := link.wait_fresh(None, 1.0)) is not None and n.state.estimate_resets == 7, 3.0)
     finally:
         link.close()
         vehicle.close()

@@ -65,6 +65,7 @@ class StateAssembler:
         self._att_n = self._pos_n = 0
         self._quat_source_t = -math.inf
         self._lpn_t = -math.inf
+        self._resets = 0                # ODOMETRY reset_counter as last received
 
     @property
     def rejected(self) -> int:
@@ -144,8 +145,11 @@ class StateAssembler:
                 self._cond.notify_all()
 
     def odometry(self, pos_ned_m, quat_wxyz, vel_m_s, rates_frd_rad_s, vehicle_time_s,
-                 velocity_frame: int):
-        """ODOMETRY: a whole state; the velocity is rotated to NED when sent in body FRD."""
+                 velocity_frame: int, reset_counter: int = 0):
+        """ODOMETRY: a whole state; the velocity is rotated to NED when sent in body FRD.
+        ``reset_counter`` (the estimator's resets) is kept even while LOCAL_POSITION_NED is
+        the position taken: the state carries it (VehicleState.estimate_resets)."""
+        self._resets = int(reset_counter)
         q = tuple(map(float, quat_wxyz))
         v = vel_m_s
         if velocity_frame == MAV_FRAME_BODY_FRD:
@@ -167,7 +171,7 @@ class StateAssembler:
             return None
         now = self._clock()
         state = VehicleState(max(self._att_t, self._pos_t), self._pos, self._vel, self._quat, self._rates,
-                             now - self._att_t, now - self._pos_t)
+                             now - self._att_t, now - self._pos_t, self._resets)
         return StateSample(state, max(self._att_vt, self._pos_vt), (self._att_n, self._pos_n))
 
     def is_fresh(self, mark: tuple[int, int] | None) -> bool:

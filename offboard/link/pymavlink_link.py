@@ -50,7 +50,7 @@ class PymavlinkLink(LinkCore):
         elif t == "ODOMETRY":
             a.odometry((msg.x, msg.y, msg.z), tuple(msg.q), (msg.vx, msg.vy, msg.vz),
                        (msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_usec / 1e6,
-                       int(msg.child_frame_id))
+                       int(msg.child_frame_id), int(msg.reset_counter))
 
     def _on_attitude_quaternion(self, decoded) -> None:
         t_ms, q, w = decoded
