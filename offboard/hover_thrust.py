@@ -16,8 +16,11 @@ from __future__ import annotations
 
 import math
 
-# Process noise (normalised thrust)^2 per second: the hover thrust drifts slowly (battery sag).
-PROCESS_NOISE = 0.03 ** 2
+# Process noise (normalised thrust)^2 per second: the hover thrust drifts slowly (battery sag;
+# PX4's HTE_HT_NOISE is 0.0036). 0.03 let the estimate wander by +-15 % on PX4 SITL (EKF2's
+# vertical velocity, differenced, is noisier than the filter's measurement noise says); a wrong
+# start is still learnt within a second from the initial 0.1 sigma.
+PROCESS_NOISE = 0.005 ** 2
 # Measurement noise (m/s^2)^2: a velocity differenced at 125 Hz, EKF2's velocity jitter ~5 mm/s.
 MEASUREMENT_NOISE = 1.5 ** 2
 # Innovations beyond this many sigmas (a manoeuvre, a bump) are not fused.
