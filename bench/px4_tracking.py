@@ -114,8 +114,15 @@ def offboard_run(mode: str, config: Path, connection: str, log_dir: Path) -> tup
     return res, (read_controller_csv(csv_path) if csv_path.exists() else {})
 
 
-def track_figures(res: dict[str, Any], track: dict) -> dict[str, Any]:
+def track_figures(res: dict[str, Any], track: dict, weight_n: float | None = None) -> dict[str, Any]:
+    """One offboard flight's figures from its JSON result and the track phase of its log;
+    ``weight_n`` (the file's m g, N) adds the hover thrust newtons were mapped through (median
+    over the track: the normalised thrust sent per newton commanded, times m g) and the flight
+    stack's own figure read before arming."""
     out: dict[str, Any] = {"ok": bool(track), "reason": res.get("reason"), "exit_code": res.get("exit_code")}
+    params = (res.get("vehicle") or {}).get("params") or {}
+    if params.get("MPC_THR_HOVER") is not None:
+        out["mpc_thr_hover"] = params["MPC_THR_HOVER"]
     if not track:
         out["error"] = f"no track phase ({res.get('reason')}: {res.get('detail')})"
         return out
@@ -125,6 +132,9 @@ def track_figures(res: dict[str, Any], track: dict) -> dict[str, Any]:
     out["estimate"] = track_metrics(t, pos, ref)
     out["max_tilt_deg"] = float(tilt_deg(track["phi_rad"], track["theta_rad"]).max())
     out["state_rate_hz"] = float((len(t) - 1) / (t[-1] - t[0])) if len(t) > 1 else math.nan
+    lifting = track["cmd_T_n"] > 1.0
+    if weight_n and lifting.any():
+        out["hover_thrust"] = float(np.median(track["sp_thrust"][lifting] / track["cmd_T_n"][lifting]) * weight_n)
     return out
 
 
@@ -133,7 +143,7 @@ def fly_offboard(mode: str, params: dict[str, float], config: Path = CONFIG) -> 
     with tempfile.TemporaryDirectory(prefix="px4-tracking-") as tmp, SitlInstance(params=params) as sitl:
         res, track = offboard_run(mode, config, sitl.connection, Path(tmp) / "log")
         sitl.stop()
-        out = track_figures(res, track)
+        out = track_figures(res, track, load_config(config).vehicle.hover_thrust_n)
         ulogs = sitl.ulogs()
         if out["ok"] and ulogs:
             t = track["t_s"]
@@ -178,7 +188,7 @@ def fly_sim_bridge(mode: str, params: dict[str, float], config: Path = CONFIG, s
             res, track = offboard_run(mode, cfg, f"udpin:127.0.0.1:{port}", Path(tmp) / "log")
         finally:
             sim.stop()
-        return track_figures(res, track)
+        return track_figures(res, track, load_config(cfg).vehicle.hover_thrust_n)
 
 
 # --- PX4's own position controller ------------------------------------------------------------
@@ -306,6 +316,9 @@ def summarise_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     tilts = [r["max_tilt_deg"] for r in ok]
     if tilts:
         out["max_tilt_deg"] = float(max(tilts))
+    hover = [r["hover_thrust"] for r in ok if "hover_thrust" in r]
+    if hover:
+        out["hover_thrust"] = float(np.median(hover))
     return out
 
 
@@ -328,6 +341,8 @@ def fly_interleaved(name: str, runs: int, controllers: list[str], fly, truth: bo
                 line += (f"truth {r.get('truth', {}).get('rms_m', math.nan):.3f} m, " if truth
                          else f"max {r['estimate']['max_m']:.3f} m, ")
                 line += f"tilt {r['max_tilt_deg']:.1f} deg"
+                if "hover_thrust" in r:
+                    line += f", hover thrust {r['hover_thrust']:.3f}"
             else:
                 line = f"FAILED: {r.get('error')}"
             print(f"{name}: run {i + 1}/{runs} {c}: {line}, load {load:.1f}", file=sys.stderr, flush=True)
