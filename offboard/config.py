@@ -379,7 +379,8 @@ class ControllerConfig:
     velocity_bias_tau_s: float = key("float", 0.0, non_negative)
     estimate_jump_m: float = key("float", 0.0, non_negative)
     # Estimate the normalised hover thrust in flight (offboard.hover_thrust) and map newtons to
-    # the wire's thrust through it (rates and attitude modes).
+    # the wire's thrust through it (rates and attitude modes). On PX4 it is learnt from
+    # MPC_THR_HOVER whatever this says (offboard.link.px4: that figure is only a setting).
     hover_thrust_estimate: bool = key("bool", False)
     poles: Mapping[str, LoopSpec] = key("table", {}, parse=_poles)
     max_state: Mapping[str, float] = key("table", {}, section="lqr", parse=number_map(STATE_NAMES))

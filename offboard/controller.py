@@ -364,11 +364,13 @@ class Controller:
         self.t_min_n = self.ccfg.min_thrust_frac / per_n
         self.t_max_n = self.ccfg.max_thrust_frac / per_n
 
-    def adopt_hover_thrust(self, hover_thrust: float) -> None:
-        """The flight stack's own hover thrust (ArduCopter's MOT_THST_HOVER), before the flight:
-        the newton mapping and the hover-thrust estimate start from it."""
+    def adopt_hover_thrust(self, hover_thrust: float, learn: bool = False) -> None:
+        """The flight stack's own hover thrust (PX4's MPC_THR_HOVER, ArduCopter's
+        MOT_THST_HOVER), before the flight: the newton mapping and the hover-thrust estimate
+        start from it. ``learn``: estimate it in flight from there even when the file's
+        ``hover_thrust_estimate`` is off (the stack's figure is only a setting: PX4's)."""
         self.set_hover_thrust(hover_thrust)
-        if self.hover_estimator is not None:
+        if (self.hover_estimator is not None or learn) and self.mode != "thrust-torque":
             self.hover_estimator = HoverThrustEstimator(hover_thrust, self.g, self.kv_m)
 
     def thrust_n(self, normalised: float) -> float:

@@ -604,10 +604,11 @@ class Flight:
         if pre.refusal:
             raise _Stop(ExitReason.REFUSED, f"refused before arming: {pre.refusal}")
         if pre.hover_thrust is not None:
-            self.controller.adopt_hover_thrust(pre.hover_thrust)
+            self.controller.adopt_hover_thrust(pre.hover_thrust, learn=pre.learn_hover_thrust)
         self._cancel_angle_boost = pre.cancel_angle_boost
         self._say("params", ", ".join(f"{k} {'not served' if v is None else format(v, 'g')}" for k, v in values.items())
                   + (f"; newtons to thrust through hover thrust {pre.hover_thrust:.3f}" if pre.hover_thrust else "")
+                  + ("; learnt in flight from there" if pre.hover_thrust and self.controller.hover_estimator else "")
                   + ("; angle boost cancelled" if pre.cancel_angle_boost else ""))
         for note in pre.notes:
             self._event("note", note)

@@ -1,7 +1,8 @@
 """The hover thrust on a vehicle whose file is wrong: read from the flight stack before arming
 (PX4's MPC_THR_HOVER, which sim_bridge serves as the file's figure), learnt in flight
 (offboard.hover_thrust), and newtons mapped to the wire's thrust through it. Lockstep flights on
-sim_bridge with configs/sih_quadx.toml (hover_thrust_estimate on, as for PX4)."""
+sim_bridge with configs/sih_quadx.toml, whose hover_thrust_estimate is off: PX4's stack
+(offboard.link.px4) has it learnt from MPC_THR_HOVER all the same."""
 from __future__ import annotations
 
 import json
@@ -29,7 +30,7 @@ def test_heavier_vehicle_than_its_file_learns_its_hover_thrust_and_tracks(sim_fa
     """25 % heavier than the file says: MPC_THR_HOVER (the file's 0.49) is wrong by as much; the
     estimate converges to the vehicle's own hover thrust and the figure-8 is flown as on the
     file's vehicle."""
-    cfg = quick_config(tmp_path, base="sih_quadx", sim={"mass_scale": 1.25}, controller={"hover_thrust_estimate": True})
+    cfg = quick_config(tmp_path, base="sih_quadx", sim={"mass_scale": 1.25})
     sim, port = sim_factory(cfg)
     r = fly(cfg, port, tmp_path / "log", mode=mode, trajectory="figure8")
     assert r.reason is ExitReason.COMPLETE, r.detail
@@ -43,14 +44,3 @@ def test_heavier_vehicle_than_its_file_learns_its_hover_thrust_and_tracks(sim_fa
     print(f"hover thrust: served {served:.3f}, true {truth:.3f}, track {h.min():.3f}-{h.max():.3f}")
     assert np.all(np.abs(h - truth) < 0.05 * truth), (h.min(), h.max(), truth)
     assert r.track_rms_m < 0.06 and r.max_tilt_deg < 30.0
-
-
-def test_without_the_estimate_the_wrong_file_holds_only_through_the_integrator(sim_factory, tmp_path):  # noqa: F811
-    """The same heavy vehicle with the estimate off: the thrust stays mapped through the served
-    (wrong) hover thrust all flight; what the estimate learns is not there by accident."""
-    cfg = quick_config(tmp_path, base="sih_quadx", sim={"mass_scale": 1.25}, controller={"hover_thrust_estimate": False})
-    sim, port = sim_factory(cfg)
-    r = fly(cfg, port, tmp_path / "log", mode="rates", trajectory="hover")
-    assert r.reason is ExitReason.COMPLETE, r.detail
-    h = hover_thrust_flown(read_log(tmp_path / "log"))
-    assert np.allclose(h, SIH.vehicle.hover_thrust_n / 20.0, atol=1e-3)

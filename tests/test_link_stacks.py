@@ -37,9 +37,11 @@ def test_modes_decode_and_encode_per_stack():
 def test_px4_hover_thrust_comes_from_mpc_thr_hover():
     pre = PX4_STACK.preflight({"MPC_THR_HOVER": 0.55}, "rates")
     assert pre.refusal is None and pre.hover_thrust == 0.55 and not pre.cancel_angle_boost and pre.notes == ()
+    assert pre.learn_hover_thrust                      # a setting: learnt in flight from there
     for bad in (None, 0.0, 1.0):           # not served, or not a hover thrust: the file's rotor curve
         pre = PX4_STACK.preflight({"MPC_THR_HOVER": bad}, "attitude")
         assert pre.refusal is None and pre.hover_thrust is None and "MPC_THR_HOVER" in pre.notes[0]
+        assert not pre.learn_hover_thrust
     assert any("MPC_THR_HOVER" in n for n in PX4_STACK.readiness({"MPC_THR_HOVER": 0.5})[1])
 
 

@@ -194,7 +194,8 @@ class Px4Stack(FlightStack):
     for the disarm; EVENTs in words from its metadata; COM_OF_LOSS_T decides the offboard loss.
     MPC_THR_HOVER, read before arming, is the hover thrust newtons map through (PX4's own
     position controller maps acceleration to thrust through it, or through its hover-thrust
-    estimate, which MAVLink does not carry)."""
+    estimate, which MAVLink does not carry): a setting, which offboard learns in flight from,
+    as PX4 does."""
 
     name = "PX4"
     autopilot = MAV_AUTOPILOT_PX4
@@ -226,7 +227,7 @@ class Px4Stack(FlightStack):
 
     def preflight(self, values: dict[str, float | None], mode: str) -> Preflight:
         hover, notes = hover_thrust_from("MPC_THR_HOVER", values.get("MPC_THR_HOVER"))
-        return Preflight(hover_thrust=hover, notes=notes)
+        return Preflight(hover_thrust=hover, learn_hover_thrust=hover is not None, notes=notes)
 
     def readiness(self, values: dict[str, float | None]) -> tuple[list[str], list[str]]:
         notes = []

@@ -49,12 +49,15 @@ class Preflight:
 
     ``refusal``: why the flight must not start (None: it may); ``hover_thrust``: the normalised
     thrust (0..1) that hovers, by the vehicle's own figure (None: the vehicle file's rotor curve);
+    ``learn_hover_thrust``: that figure is only a setting, to be learnt in flight from
+    (offboard.hover_thrust) whatever the vehicle file's ``hover_thrust_estimate``;
     ``cancel_angle_boost``: the stack divides the collective by cos(tilt) on its own (ArduPilot's
     angle boost), so the wire's thrust is sent multiplied by it; ``notes``: worth logging;
     ``warnings``: worth saying on the console."""
 
     refusal: str | None = None
     hover_thrust: float | None = None
+    learn_hover_thrust: bool = False
     cancel_angle_boost: bool = False
     notes: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()
