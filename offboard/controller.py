@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -63,6 +64,9 @@ INTEGRAL_YAW_RAD = 0.5              # equivalent yaw error
 AIRBORNE_HEIGHT_M = 0.5
 # Below this height (m) above the ground the horizontal errors are not fed back (level lift-off).
 LIFTOFF_HEIGHT_M = 0.1
+# Steps of integration kept for a reset its counter names late (estimate.RESET_WINDOW_S at up to
+# 1 kHz).
+RESET_HISTORY_STEPS = 320
 # Relative difference at which a limited command counts as saturated.
 SAT_TOL = 1e-9
 # A gain swap in flight (Controller.stage): what the new integrators cannot take of the command's
@@ -225,6 +229,10 @@ class Controller:
         if ccfg.hover_thrust_estimate and mode != "thrust-torque":
             self.hover_estimator = HoverThrustEstimator(self.m * self.g * self.thrust_per_n, self.g, self.kv_m)
         self._last_sent = None              # (thrust N, vertical part of the normalised thrust)
+        # False while the vehicle flies itself (its own land mode after a handover): what we send
+        # is not what it flies, and the hover thrust must not be learnt from it.
+        self.hover_learning = True
+        self._integrated_s: deque[tuple[float, float, float]] = deque(maxlen=RESET_HISTORY_STEPS)
         self._ground_down_m = None          # down (m) of the ground, when the flight started there
         self._ground_pending = False
         self._last = None
@@ -356,11 +364,13 @@ class Controller:
         self.t_min_n = self.ccfg.min_thrust_frac / per_n
         self.t_max_n = self.ccfg.max_thrust_frac / per_n
 
-    def adopt_hover_thrust(self, hover_thrust: float) -> None:
-        """The flight stack's own hover thrust (ArduCopter's MOT_THST_HOVER), before the flight:
-        the newton mapping and the hover-thrust estimate start from it."""
+    def adopt_hover_thrust(self, hover_thrust: float, learn: bool = False) -> None:
+        """The flight stack's own hover thrust (PX4's MPC_THR_HOVER, ArduCopter's
+        MOT_THST_HOVER), before the flight: the newton mapping and the hover-thrust estimate
+        start from it. ``learn``: estimate it in flight from there even when the file's
+        ``hover_thrust_estimate`` is off (the stack's figure is only a setting: PX4's)."""
         self.set_hover_thrust(hover_thrust)
-        if self.hover_estimator is not None:
+        if (self.hover_estimator is not None or learn) and self.mode != "thrust-torque":
             self.hover_estimator = HoverThrustEstimator(hover_thrust, self.g, self.kv_m)
 
     def thrust_n(self, normalised: float) -> float:
@@ -383,7 +393,9 @@ class Controller:
         self._blend = None
         self._integral = [0.0, 0.0, 0.0, 0.0]
         self.conditioner.reset()
+        self._integrated_s.clear()
         self._last_sent = None          # the hover-thrust estimate itself is kept: it is the vehicle's
+        self.hover_learning = True
         self._ground_pending = bool(on_ground)
         self._ground_down_m = None
 
@@ -430,13 +442,26 @@ class Controller:
         ground = self._ground_down_m
         if self.hover_estimator is not None:
             self._learn_hover_thrust(z, vz, dt_s, ground)
-        vx, vy, vz, jump = self.conditioner.update(x, y, z, vx, vy, vz, dt_s)
+        vx, vy, vz, jump = self.conditioner.update(x, y, z, vx, vy, vz, dt_s, state.estimate_resets)
         off = self.ref_offset_m
         if jump is not None:
             # An estimator reset: the vehicle did not move, its estimate did; so does the path.
             off[0] += jump[0]
             off[1] += jump[1]
             off[2] += jump[2]
+            age = self.conditioner.jump_age_s
+            if age > 0.0:
+                # Known late (its counter came after it): what the integrators took of the jump
+                # meanwhile is taken back, so they hold the force they held before it.
+                h_s = z_s = 0.0
+                for dt, h, zi in reversed(self._integrated_s):
+                    if age <= 1e-9:
+                        break
+                    age -= dt
+                    h_s, z_s = h_s + h, z_s + zi
+                I, lim = self._integral, self._integral_bounds
+                for i, d in enumerate((jump[0] * h_s, jump[1] * h_s, jump[2] * z_s)):
+                    I[i] = min(max(I[i] - d, -lim[i]), lim[i])
         xr, yr, zr = xr + off[0], yr + off[1], zr + off[2]
 
         # World -> heading frame of the current yaw: (forward, right) = Rz(psi)^T (north, east).
@@ -511,14 +536,19 @@ class Controller:
         if integrating:
             # World-frame errors (the integrals are world-frame); none sideways while lifting off.
             self._integrate((0.0, 0.0) if lifting_off else (dxn, dyn), ez, e_psi, dt_s)
+        # How long each recent step integrated (sideways, down): a reset known late takes its
+        # jump back out of the integrators over those.
+        self._integrated_s.append((dt_s, dt_s if integrating and not lifting_off else 0.0,
+                                   dt_s if integrating else 0.0))
         self._last = _LastStep(e, command, u, values, ff, thrust_sat, att_sat, clamped, integrating, tuple(I))
         return setpoint
 
     def _learn_hover_thrust(self, down_m: float, vd_m_s: float, dt_s: float, ground_down_m: float | None) -> None:
         """One step of the hover-thrust estimate from the last thrust sent and the climb rate;
         only in the air (PX4 waits for its land detector): on the legs the thrust holds nothing
-        up and the filter would learn a hover thrust of zero."""
-        if self._last_sent is not None and dt_s > 0.0 and (
+        up and the filter would learn a hover thrust of zero. Not while the vehicle flies itself
+        (``hover_learning`` False: it ignores the thrust sent, and the filter would run to its bound)."""
+        if self._last_sent is not None and dt_s > 0.0 and self.hover_learning and (
                 ground_down_m is None or down_m < ground_down_m - AIRBORNE_HEIGHT_M):
             self._remap_thrust(self.hover_estimator.update(self._last_sent[1], vd_m_s, dt_s))
 

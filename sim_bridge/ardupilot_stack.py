@@ -43,6 +43,7 @@ class ArduCopterStack(FlightStack):
 
     autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
     reverts_mode_on_disarm = False        # ArduCopter stays in LAND after it disarms there
+    hover_thrust_param = None                 # MOT_THST_HOVER, set in __init__
 
     def __init__(self, vehicle, params: dict[str, float] | None = None, **kw):
         ours = dict(COPTER_PARAMS)

@@ -59,6 +59,7 @@ PARAM_DEFAULTS: dict[str, float] = {
     "SIM_EST_SETTLE_T": 1.0,
 }
 INT_PARAMS = frozenset({"COM_OBL_RC_ACT"})
+HOVER_THRUST_PARAM = "MPC_THR_HOVER"
 OBL_ACTIONS = (3, 4, 5)
 # A stream counts as live when the newest setpoint is younger than this (PX4: faster than 2 Hz).
 STREAM_FRESH_S = 0.5
@@ -383,6 +384,9 @@ class FlightStack:
 
     autopilot = 12           # HEARTBEAT autopilot: MAV_AUTOPILOT_PX4 (sim_bridge.ardupilot_stack: 3)
     reverts_mode_on_disarm = True    # PX4 goes back to the user's last armable mode on disarm
+    # PX4's hover-thrust parameter, served as the vehicle file's hover unless [sim.params] sets it
+    # (the file's figure, as a user sets MPC_THR_HOVER; [sim] mass_scale etc. make it wrong).
+    hover_thrust_param: str | None = HOVER_THRUST_PARAM
 
     def __init__(self, vehicle, params: dict[str, float] | None = None, control_rate_hz: float = DEFAULT_CONTROL_RATE_HZ,
                  max_tilt_rad: float = DEFAULT_MAX_TILT_RAD, max_rate_rad_s: float = DEFAULT_MAX_RATE_RAD_S):
@@ -392,6 +396,8 @@ class FlightStack:
             self.params.update(params)
         self.dt_s = 1.0 / control_rate_hz
         self.ctl = Cascade(vehicle, self.dt_s, max_tilt_rad, max_rate_rad_s)
+        if self.hover_thrust_param and self.hover_thrust_param not in self.params:
+            self.params[self.hover_thrust_param] = round(self.ctl.mass_kg * self.ctl.g / self.ctl.max_collective_n, 4)
         self.mode = "AUTO.LOITER"
         self.mode_after_disarm = self.mode   # PX4's UserModeIntention::_nav_state_after_disarming
         self.mode_by_user = True             # the mode is one a command asked for, not a failsafe's
