@@ -364,10 +364,11 @@ class Plant:
 @dataclass(frozen=True)
 class EstimateParams:
     """What the reported estimate adds to the truth: white noise (1 sigma), constant bias, delay,
-    and slow drifts (second-order Gauss-Markov, 1 sigma, time constant) on the position and,
-    independently, on the velocity: PX4's EKF2 on SIH is off the truth by about 0.06-0.1 m and
-    0.1-0.2 m/s with correlation times of 1-1.5 s, and its velocity is not the derivative of its
-    position (ULog, vehicle_local_position against vehicle_local_position_groundtruth)."""
+    and slow drifts (second-order Gauss-Markov, 1 sigma, one time constant) on the position, on
+    the velocity and on the attitude, each independent: PX4's EKF2 on SIH is off the truth by
+    about 0.1 m, 0.2 m/s and 1 degree of tilt with correlation times of 1-1.5 s, and its velocity
+    is not the derivative of its position (ULog, vehicle_local_position and vehicle_attitude
+    against their ``_groundtruth``)."""
 
     position_noise_m: float = 0.0
     velocity_noise_m_s: float = 0.0
@@ -378,6 +379,7 @@ class EstimateParams:
     position_drift_m: float = 0.0
     velocity_drift_m_s: float = 0.0
     drift_time_constant_s: float = 1.0
+    attitude_drift_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)   # about north, east, down (world)
 
 
 @dataclass
@@ -394,6 +396,8 @@ class Estimator:
         self.rng = random.Random(self.seed + 0x5EED)
         self.drift = [0.0] * 6          # position (m) and velocity (m/s) drifts, NED
         self._drift_stage = [0.0] * 6   # the first lag of each drift
+        self.attitude_drift = [0.0] * 3         # rad, small rotation about N, E, D (world)
+        self._attitude_stage = [0.0] * 3
         self._drift_t_s: float | None = None
 
     @property
@@ -401,7 +405,7 @@ class Estimator:
         p = self.params
         return bool(p.position_noise_m or p.velocity_noise_m_s or p.attitude_noise_rad
                     or p.rate_noise_rad_s or any(p.position_bias_m) or p.delay_s > 0.0
-                    or p.position_drift_m or p.velocity_drift_m_s)
+                    or p.position_drift_m or p.velocity_drift_m_s or any(p.attitude_drift_rad))
 
     def _advance_drift(self, t_s: float) -> None:
         """Second-order Gauss-Markov step to ``t_s``: white noise through two first-order lags of
@@ -410,16 +414,24 @@ class Estimator:
         (random-walk-like) drift of the same sigma would exceed tenfold."""
         p = self.params
         last, self._drift_t_s = self._drift_t_s, t_s
-        if last is None or t_s <= last or not (p.position_drift_m or p.velocity_drift_m_s):
+        if last is None or t_s <= last:
             return
         a = math.exp(-(t_s - last) / p.drift_time_constant_s)
         # Two equal lags halve the variance of the first: the input is scaled by sqrt(2).
         k = math.sqrt(2.0 * (1.0 - a * a))
-        d, stage, g = self.drift, self._drift_stage, self.rng.gauss
-        for i in range(6):
-            sigma = p.position_drift_m if i < 3 else p.velocity_drift_m_s
-            stage[i] = a * stage[i] + sigma * k * g(0.0, 1.0)
-            d[i] = a * d[i] + (1.0 - a) * stage[i]
+        g = self.rng.gauss
+        # Each part draws only when it is on, so a table without it keeps its noise sequence.
+        if p.position_drift_m or p.velocity_drift_m_s:
+            d, stage = self.drift, self._drift_stage
+            for i in range(6):
+                sigma = p.position_drift_m if i < 3 else p.velocity_drift_m_s
+                stage[i] = a * stage[i] + sigma * k * g(0.0, 1.0)
+                d[i] = a * d[i] + (1.0 - a) * stage[i]
+        if any(p.attitude_drift_rad):
+            d, stage = self.attitude_drift, self._attitude_stage
+            for i, sigma in enumerate(p.attitude_drift_rad):
+                stage[i] = a * stage[i] + sigma * k * g(0.0, 1.0)
+                d[i] = a * d[i] + (1.0 - a) * stage[i]
 
     def update(self, truth: BodyState) -> BodyState:
         p = self.params
@@ -439,9 +451,14 @@ class Estimator:
         dn, de, dd, dvn, dve, dvd = self.drift
         bx, by, bz = p.position_bias_m
         bx, by, bz = bx + dn, by + de, bz + dd
+        w, x, y, z = base.qw, base.qx, base.qy, base.qz
+        if any(p.attitude_drift_rad):
+            # The attitude drift turns the true attitude in the world frame: (1, drift/2) (x) q.
+            ax, ay, az = (v / 2 for v in self.attitude_drift)
+            w, x, y, z = (w - ax * x - ay * y - az * z, x + ax * w + ay * z - az * y,
+                          y + ay * w - ax * z + az * x, z + az * w + ax * y - ay * x)
         # A small random rotation for attitude noise: q_est = q (x) (1, d/2).
         dx, dy, dz = g(0.0, sa) / 2, g(0.0, sa) / 2, g(0.0, sa) / 2
-        w, x, y, z = base.qw, base.qx, base.qy, base.qz
         qw = w - x * dx - y * dy - z * dz
         qx = x + w * dx + y * dz - z * dy
         qy = y + w * dy - x * dz + z * dx

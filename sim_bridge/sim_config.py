@@ -15,7 +15,8 @@ flat ground at PX4's default home. Example::
     position_noise = 0.02            # m, 1 sigma, on the reported estimate
     position_drift = 0.08            # m, 1 sigma: slow estimate error (an EKF's, not white)
     velocity_drift = 0.15            # m/s, 1 sigma, independent of the position's
-    drift_time_constant = 1.3        # s, of both drifts
+    drift_time_constant = 1.3        # s, of the drifts
+    attitude_drift = [0.02, 0.015, 0.07]   # rad, 1 sigma: slow attitude error about N, E, D (world)
     max_stream_rate_hz = 125.0       # the most any stream is sent at, whatever is asked
     home = [47.397742, 8.545594, 488.0]   # lat deg, lon deg, alt m AMSL
     [sim.params]
@@ -46,6 +47,10 @@ def _home(v: Any) -> str | None:
     if not (-90.0 < v[0] < 90.0 and -180.0 <= v[1] <= 180.0):
         return f"latitude must be in (-90, 90) and longitude in [-180, 180], got {list(v)}"
     return None
+
+
+def _all_non_negative(v: Any) -> str | None:
+    return None if all(x >= 0 for x in v) else f"every entry must be >= 0, got {list(v)}"
 
 
 # ArduCopter's parameter names the simulator reads with --flight-stack ardupilot (sim_bridge.ardupilot_stack).
@@ -103,6 +108,8 @@ class SimConfig:
     position_drift_m: float = key("float", _EST.position_drift_m, non_negative, toml="position_drift")
     velocity_drift_m_s: float = key("float", _EST.velocity_drift_m_s, non_negative, toml="velocity_drift")
     drift_time_constant_s: float = key("float", _EST.drift_time_constant_s, positive, toml="drift_time_constant")
+    attitude_drift_rad: tuple[float, float, float] = key("vec3", _EST.attitude_drift_rad, _all_non_negative,
+                                                         toml="attitude_drift")
     max_stream_rate_hz: float = key("float", 1000.0, in_range(1.0, 1000.0))   # the most any stream is sent at
     estimate_delay_s: float = key("float", _EST.delay_s, in_range(0.0, 1.0), toml="estimate_delay")
     estimator_settle_s: float = key("float", PARAM_DEFAULTS["SIM_EST_SETTLE_T"], non_negative,
@@ -167,4 +174,4 @@ def estimate_params(sim: SimConfig):
                           attitude_noise_rad=sim.attitude_noise_rad, rate_noise_rad_s=sim.rate_noise_rad_s,
                           position_bias_m=sim.position_bias_m, delay_s=sim.estimate_delay_s,
                           position_drift_m=sim.position_drift_m, velocity_drift_m_s=sim.velocity_drift_m_s,
-                          drift_time_constant_s=sim.drift_time_constant_s)
+                          drift_time_constant_s=sim.drift_time_constant_s, attitude_drift_rad=sim.attitude_drift_rad)

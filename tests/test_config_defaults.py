@@ -29,7 +29,7 @@ KEYS = {
                "failsafe", "geofence_east_m", "geofence_north_m", "heartbeat_timeout_s", "land_speed_m_s",
                "max_speed_m_s", "max_tilt_deg", "mode", "pre_stream_s", "settle_s", "state_max_age_s",
                "takeoff_altitude_m", "takeoff_speed_m_s", "trajectory", "trajectory_options"),
-    "sim": ("arm_scale", "attitude_noise", "battery_cells", "control_rate_hz", "crash_speed", "crash_tilt_deg",
+    "sim": ("arm_scale", "attitude_drift", "attitude_noise", "battery_cells", "control_rate_hz", "crash_speed", "crash_tilt_deg",
             "drag_linear", "drag_quadratic", "drag_rotational", "drift_time_constant", "estimate_delay",
             "estimator_settle", "external_force", "external_moment", "gust_std", "gust_time_constant", "home",
             "inertia_scale", "mass_scale", "max_stream_rate_hz", "motor_scale", "motor_time_constant", "params",
@@ -61,7 +61,8 @@ PARSED = {
             "physics_rate_hz": 1000.0, "control_rate_hz": 250.0, "crash_speed_m_s": 3.0, "crash_tilt_deg": 70.0,
             "position_noise_m": 0.0, "velocity_noise_m_s": 0.0, "attitude_noise_rad": 0.0, "rate_noise_rad_s": 0.0,
             "position_bias_m": (0.0, 0.0, 0.0), "position_drift_m": 0.0, "velocity_drift_m_s": 0.0,
-            "drift_time_constant_s": 1.0, "max_stream_rate_hz": 1000.0, "estimate_delay_s": 0.0,
+            "drift_time_constant_s": 1.0, "attitude_drift_rad": (0.0, 0.0, 0.0), "max_stream_rate_hz": 1000.0,
+            "estimate_delay_s": 0.0,
             "estimator_settle_s": 1.0, "home_lat_deg": 47.397742, "home_lon_deg": 8.545594, "home_alt_m": 488.0,
             "battery_cells": 4, "params": {}},
 }
@@ -89,6 +90,7 @@ EXPLICIT = {
             "crash_speed": "3.0", "crash_tilt_deg": "70.0", "position_noise": "0.0", "velocity_noise": "0.0",
             "attitude_noise": "0.0", "rate_noise": "0.0", "position_bias": "[0.0, 0.0, 0.0]",
             "position_drift": "0.0", "velocity_drift": "0.0", "drift_time_constant": "1.0",
+            "attitude_drift": "[0.0, 0.0, 0.0]",
             "max_stream_rate_hz": "1000.0", "estimate_delay": "0.0", "estimator_settle": "1.0",
             "home": "[47.397742, 8.545594, 488.0]", "battery_cells": "4", "params": "{}"},
 }

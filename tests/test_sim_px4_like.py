@@ -38,6 +38,21 @@ def test_drift_has_ekf2s_size_and_smoothness():
     assert np.corrcoef(a[:-lag], a[lag:])[0, 1] > 0.4
 
 
+def test_attitude_drift_has_ekf2s_size_and_moves_only_the_attitude():
+    e = Estimator(EstimateParams(attitude_drift_rad=(0.021, 0.015, 0.07), drift_time_constant_s=1.3), seed=2)
+    out = []
+    for k in range(125 * 300):
+        s = e.update(BodyState(t_s=k / 125.0))
+        out.append((2 * s.qx, 2 * s.qy, 2 * s.qz, s.north_m, s.vn_m_s, s.p_rad_s))
+    x = np.array(out)
+    std = x.std(axis=0)
+    # EKF2 on SIH (ULog, vehicle_attitude against vehicle_attitude_groundtruth): about 1 degree of
+    # tilt, a few of heading, slow; the position, the velocity and the gyro stay the truth.
+    assert 0.014 < std[0] < 0.03 and 0.01 < std[1] < 0.022 and 0.045 < std[2] < 0.1
+    assert np.diff(x[:, 0]).std() < 1e-3
+    assert not x[:, 3:].any()
+
+
 def test_drift_is_deterministic_per_seed():
     assert np.array_equal(drift_samples(3, 500), drift_samples(3, 500))
     assert not np.array_equal(drift_samples(3, 500), drift_samples(4, 500))
