@@ -100,10 +100,12 @@ def read_controller_csv(path: Path) -> dict[str, np.ndarray]:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0] if k != "phase"}
 
 
-def offboard_run(mode: str, config: Path, connection: str, log_dir: Path) -> tuple[dict[str, Any], dict]:
-    """``offboard run --json`` against ``connection``: its JSON result and the track phase of its log."""
+def offboard_run(mode: str, config: Path, connection: str, log_dir: Path,
+                 sync: str = "timer") -> tuple[dict[str, Any], dict]:
+    """``offboard run --json`` against ``connection``: its JSON result and the track phase of its log.
+    ``sync``: offboard run's --sync (``state`` against a lockstep simulator)."""
     cmd = [sys.executable, "-m", "offboard", "run", "--config", str(config), "--connect", connection,
-           "--mode", mode, "--json", "--log-dir", str(log_dir)]
+           "--mode", mode, "--json", "--log-dir", str(log_dir), "--sync", sync]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=FLIGHT_TIMEOUT_S)
     try:
         res = json.loads(proc.stdout)

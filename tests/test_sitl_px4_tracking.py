@@ -1,24 +1,43 @@
 """offboard on the real flight stack (PX4 SITL, SIH) with the LQI designs of configs/sih_quadx.toml,
-and sim_bridge's prediction of it: the same flight on both, the track RMS against the estimate
-within 0.5-1.5 of PX4's (the issue's target is +-30 %: see the test; the [sim] table of the file
-is what makes sim_bridge behave like SIH)."""
+and sim_bridge's prediction of it: the same flights on both, in rates and in attitude mode, the mean
+track RMS against the estimate within issue 12's +-30 % of PX4's (the [sim] table of the file is
+what makes sim_bridge behave like SIH)."""
 from __future__ import annotations
 
+import os
 import re
-import tempfile
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from bench.px4_tracking import CONFIG, fly_sim_bridge, offboard_run, track_figures
+from bench.px4_tracking import CONFIG, offboard_run, track_figures
+from offboard.config import load_config
 
-FLIGHTS = 2          # per side: one flight's RMS varies by about +-25 % run to run
-# Both real-time flights (PX4 SITL and sim_bridge) share two cores with the rest of the suite: a
-# sender waiting 111 ms for a core ended one flight STALE_STATE under the file's 0.1 s bound (seen
-# under a compile load). The test is about the tracking the two predict alike, not about that
-# failsafe (test_px4_flights and test_flight_sim test it), so both fly with a bound a busy machine
-# keeps; it changes no setpoint.
+MODES = ("rates", "attitude")
+# One PX4 flight's track RMS is set by the estimate error EKF2 happens to have in that flight: it
+# scatters by about 18 % (1 sigma, 23 fresh PX4 flights' errors replayed through sim_bridge), one
+# sim_bridge seed's by about 9 %. Two PX4 flights a mode (the modes side by side, each on its own
+# fresh PX4) and two seeds put the ratio of the means within 0.8-1.2 most of the time; when either
+# ratio is outside it, a third PX4 round decides on the mean of three against the issue's 0.7-1.3.
+# The band is never wider than the issue's.
+PX4_ROUNDS, PX4_MORE_ROUNDS = 2, 1
+SIM_SEEDS = 2
+# A PX4 flight starved of CPU at take-off (two cores, the suite beside it) can end before its
+# track phase (seen once: ENVELOPE, the controller's latency at p99 66 ms); it is flown once more,
+# with its reason printed. The prediction is what this test is about; test_px4_flights tests the
+# flights' own outcomes.
+PX4_ATTEMPTS = 2
+FIRST_BAND, BAND = (0.8, 1.2), (0.7, 1.3)
+# sim_bridge flies in lockstep (its results do not depend on the machine's load) and at a lower
+# priority than the real-time PX4 flights it runs beside, so it does not load them.
+SIM_NICE = 10
+# Both real-time ends share two cores with the rest of the suite: a sender waiting 111 ms for a
+# core ended one flight STALE_STATE under the file's 0.1 s bound (seen under a compile load). The
+# test is about the tracking the two predict alike, not about that failsafe (test_px4_flights and
+# test_flight_sim test it), so both fly with a bound a busy machine keeps; it changes no setpoint.
 LOADED_STATE_MAX_AGE_S = 0.5
 
 
@@ -32,28 +51,70 @@ def loaded_machine_config(directory: Path) -> Path:
     return path
 
 
-@pytest.mark.timeout(400)
-@pytest.mark.parametrize("mode", ["rates"])
-def test_sim_bridge_predicts_px4_tracking(px4_sitl_factory, mode, tmp_path):
-    config = loaded_machine_config(tmp_path)
-    px4, sim = [], []
-    for i in range(FLIGHTS):
+def fly_px4(px4_sitl_factory, mode: str, config: Path, log_dir: Path) -> float:
+    """One ``offboard run`` on a fresh PX4 (a second one if the first ends before its track
+    phase): its track RMS against the estimate (m)."""
+    for attempt in range(PX4_ATTEMPTS):
         sitl = px4_sitl_factory()
-        with tempfile.TemporaryDirectory() as tmp:
-            res, track = offboard_run(mode, config, sitl.connection, Path(tmp) / "log")
-        sitl.stop()
+        try:
+            res, track = offboard_run(mode, config, sitl.connection, log_dir / str(attempt))
+        finally:
+            sitl.stop()
         fig = track_figures(res, track)
-        assert fig["ok"], fig
-        px4.append(fig["estimate"]["rms_m"])
-        s = fly_sim_bridge(mode, {}, config, seed=i)     # after PX4's: a second real-time flight would load it
-        assert s["ok"], s
-        sim.append(s["estimate"]["rms_m"])
-    ratio = float(np.mean(sim) / np.mean(px4))
-    # The issue's target is +-30 % (bench/px4_tracking: 0.92 over 3 flights each, loaded). It is
-    # not met on a quiet machine: there PX4 flies the rates figure-8 at 0.054-0.077 m and
-    # sim_bridge at 0.045 m (2026-12-18, the code before and after that day's merge alike; a
-    # fresh-clone CI run read 0.598), so the prediction is 0.6-0.8 of PX4 and issue 12 stays
-    # open for it. Two flights a side scatter about +-25 % by themselves; the test holds the
-    # prediction to 0.5-1.5, which a sim or a flight gone wrong (0.2-0.3 m before the tuning)
-    # still fails.
-    assert 0.5 <= ratio <= 1.5, f"sim_bridge {sim} vs PX4 {px4}: ratio {ratio:.2f}"
+        if fig["ok"]:
+            return fig["estimate"]["rms_m"]
+        print(f"PX4 {mode} flight {attempt + 1} of {PX4_ATTEMPTS} ended before its track: {fig}")
+    pytest.fail(f"PX4 {mode}: no flight of {PX4_ATTEMPTS} reached its track phase: {fig}")
+
+
+def fly_sim_bridge(sim_vehicle_factory, mode: str, config: Path, seed: int, log_dir: Path) -> float:
+    """The same ``offboard run`` against sim_bridge in lockstep, one state a step at the rate PX4
+    streams it (the file's [sim] max_stream_rate_hz): its track RMS against the estimate (m)."""
+    cfg = load_config(config)
+    step_ms = 1000.0 / float(cfg.raw["sim"]["max_stream_rate_hz"])
+    sim = sim_vehicle_factory(vehicle=config, lockstep=True, seed=seed, step_ms=step_ms)
+    try:
+        res, track = offboard_run(mode, config, sim.connection, log_dir, sync=sim.sync)
+    finally:
+        sim.stop()
+    fig = track_figures(res, track)
+    assert fig["ok"], (mode, seed, fig)
+    return fig["estimate"]["rms_m"]
+
+
+def ratios(sim: dict[str, list[float]], px4: dict[str, list[float]]) -> dict[str, float]:
+    return {m: float(np.mean(sim[m]) / np.mean(px4[m])) for m in MODES}
+
+
+@pytest.mark.timeout(400)
+def test_sim_bridge_predicts_px4_tracking(px4_sitl_factory, sim_vehicle_factory, tmp_path):
+    config = loaded_machine_config(tmp_path)
+    sim: dict[str, list[float]] = {m: [] for m in MODES}
+    px4: dict[str, list[float]] = {m: [] for m in MODES}
+
+    def sim_flights() -> None:
+        # Linux: the nice value is the thread's, and the processes it starts inherit it.
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), SIM_NICE)
+        for seed in range(SIM_SEEDS):
+            for m in MODES:
+                sim[m].append(fly_sim_bridge(sim_vehicle_factory, m, config, seed, tmp_path / f"sim-{m}-{seed}"))
+
+    def px4_round(i: int) -> None:
+        with ThreadPoolExecutor(len(MODES)) as pool:
+            rms = pool.map(lambda m: fly_px4(px4_sitl_factory, m, config, tmp_path / f"px4-{m}-{i}"), MODES)
+            for m, r in zip(MODES, rms):
+                px4[m].append(r)
+
+    with ThreadPoolExecutor(1) as sim_pool:
+        sim_done = sim_pool.submit(sim_flights)
+        for i in range(PX4_ROUNDS):
+            px4_round(i)
+        sim_done.result()
+    r = ratios(sim, px4)
+    if not all(FIRST_BAND[0] <= x <= FIRST_BAND[1] for x in r.values()):
+        for i in range(PX4_ROUNDS, PX4_ROUNDS + PX4_MORE_ROUNDS):
+            px4_round(i)
+        r = ratios(sim, px4)
+    detail = f"sim_bridge {sim} vs PX4 {px4}: ratios {r}"
+    print(detail)
+    assert all(BAND[0] <= x <= BAND[1] for x in r.values()), detail
