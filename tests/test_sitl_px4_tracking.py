@@ -25,11 +25,14 @@ MODES = ("rates", "attitude")
 # The band is never wider than the issue's.
 PX4_ROUNDS, PX4_MORE_ROUNDS = 2, 1
 SIM_SEEDS = 2
-# A PX4 flight starved of CPU at take-off (two cores, the suite beside it) can end before its
-# track phase (seen once: ENVELOPE, the controller's latency at p99 66 ms); it is flown once more,
-# with its reason printed. The prediction is what this test is about; test_px4_flights tests the
-# flights' own outcomes.
-PX4_ATTEMPTS = 2
+# sim_bridge's lockstep loop never misses a step, so a PX4 flight is only compared when offboard's
+# loop kept its rate too: it completed and missed at most MAX_MISSED_FRACTION of its deadlines.
+# Starved of CPU (two cores, the suite's three workers beside it), a flight misses a fifth of them
+# (latency p99 20-66 ms instead of 4-5 ms) and ends in a failsafe or flies 0.3 m RMS (seen: ENVELOPE,
+# MODE_LOST); such a flight is flown again, its reason printed. The prediction is what this test is
+# about; test_px4_flights tests the flights' own outcomes.
+PX4_ATTEMPTS = 3
+MAX_MISSED_FRACTION = 0.01       # healthy flights here: 2-9 of about 3,800 steps
 FIRST_BAND, BAND = (0.8, 1.2), (0.7, 1.3)
 # sim_bridge flies in lockstep (its results do not depend on the machine's load) and at a lower
 # priority than the real-time PX4 flights it runs beside, so it does not load them.
@@ -51,9 +54,16 @@ def loaded_machine_config(directory: Path) -> Path:
     return path
 
 
+def loop_kept_its_rate(res: dict) -> bool:
+    timing = res.get("timing") or {}
+    steps = timing.get("steps") or 0
+    return res.get("reason") == "COMPLETE" and steps > 0 and \
+        timing.get("deadline_misses", steps) <= MAX_MISSED_FRACTION * steps
+
+
 def fly_px4(px4_sitl_factory, mode: str, config: Path, log_dir: Path) -> float:
-    """One ``offboard run`` on a fresh PX4 (a second one if the first ends before its track
-    phase): its track RMS against the estimate (m)."""
+    """One ``offboard run`` on a fresh PX4 whose loop kept its rate (flown again, up to
+    PX4_ATTEMPTS, when it did not): its track RMS against the estimate (m)."""
     for attempt in range(PX4_ATTEMPTS):
         sitl = px4_sitl_factory()
         try:
@@ -61,10 +71,11 @@ def fly_px4(px4_sitl_factory, mode: str, config: Path, log_dir: Path) -> float:
         finally:
             sitl.stop()
         fig = track_figures(res, track)
-        if fig["ok"]:
+        if fig["ok"] and loop_kept_its_rate(res):
             return fig["estimate"]["rms_m"]
-        print(f"PX4 {mode} flight {attempt + 1} of {PX4_ATTEMPTS} ended before its track: {fig}")
-    pytest.fail(f"PX4 {mode}: no flight of {PX4_ATTEMPTS} reached its track phase: {fig}")
+        print(f"PX4 {mode} flight {attempt + 1} of {PX4_ATTEMPTS} not compared: {res.get('reason')}, "
+              f"timing {res.get('timing')}, figures {fig}")
+    pytest.fail(f"PX4 {mode}: no flight of {PX4_ATTEMPTS} completed with its loop at its rate: {fig}")
 
 
 def fly_sim_bridge(sim_vehicle_factory, mode: str, config: Path, seed: int, log_dir: Path) -> float:
@@ -86,7 +97,7 @@ def ratios(sim: dict[str, list[float]], px4: dict[str, list[float]]) -> dict[str
     return {m: float(np.mean(sim[m]) / np.mean(px4[m])) for m in MODES}
 
 
-@pytest.mark.timeout(400)
+@pytest.mark.timeout(600)
 def test_sim_bridge_predicts_px4_tracking(px4_sitl_factory, sim_vehicle_factory, tmp_path):
     config = loaded_machine_config(tmp_path)
     sim: dict[str, list[float]] = {m: [] for m in MODES}
