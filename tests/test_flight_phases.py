@@ -23,6 +23,7 @@ from test_flight_sim import Sim, fly, free_udp_port, quick_config, wait_phase
 UP_TO_TOUCHDOWN = [
     ("connect", "vehicle system # component #, mode AUTO.LOITER, disarmed (link pymavlink)"),
     ("events", "no event texts: the vehicle does not claim MAVLink FTP; its EVENTs are shown by id"),
+    ("params", "MPC_THR_HOVER #; newtons to thrust through hover thrust #; learnt in flight from there"),
     ("phase", "prestream"),
     ("phase", "arm"),
     ("armed", "armed"),
