@@ -76,13 +76,18 @@ class ArrivalClock:
             return -math.inf
         return self.due_s + self.period_s
 
-    def polling(self, now_s: float, before_s: float) -> bool:
-        """Whether a busy-polling wait should poll at ``now_s``: from ``before_s`` before the
-        next state is due until one period after it. Outside that (the period not known yet, or
-        the state late by a whole period: lost, or the vehicle gone) it should sleep until a
-        datagram comes, so a dead link does not spin a core."""
+    def window(self, before_s: float) -> tuple[float, float]:
+        """When a busy-polling wait should poll: from ``before_s`` before the next state is due
+        until one period after it. Outside that (the period not known yet, or the state late by
+        a whole period: lost, or the vehicle gone) it should sleep until a datagram comes, so a
+        dead link does not spin a core. (-inf, -inf) while the period is unknown."""
         nxt = self.next_s()
-        return nxt - before_s <= now_s <= nxt + (self.period_s or 0.0)
+        return nxt - before_s, nxt + (self.period_s or 0.0)
+
+    def polling(self, now_s: float, before_s: float) -> bool:
+        """Whether a busy-polling wait should poll at ``now_s`` (see :meth:`window`)."""
+        lo, hi = self.window(before_s)
+        return lo <= now_s <= hi
 
     def alarm_s(self, before_s: float) -> float:
         """When a wait that polls from ``before_s`` before the next state should wake from its

@@ -29,6 +29,7 @@ PREFERRED_SOURCE_HOLD_S = 0.5
 # (a jittery or duplicating link) and is dropped; a bigger step back is a vehicle that rebooted.
 REORDER_WINDOW_S = 1.0
 MAV_FRAME_BODY_FRD = 12
+_isfinite, _sqrt = math.isfinite, math.sqrt
 
 
 class StateSample(NamedTuple):
@@ -90,22 +91,50 @@ class StateAssembler:
             self.counters.rx_rejected += 1
             return
         n = math.sqrt(n2)
-        quat_t, rates_t = (qw / n, qx / n, qy / n, qz / n), (p, q, r)
+        self._store_attitude((qw / n, qx / n, qy / n, qz / n), (p, q, r), float(vehicle_time_s), quaternion)
+
+    def _store_attitude(self, quat_t, rates_t, vt: float, quaternion: bool) -> None:
+        """Take a checked attitude (unit quaternion and rates, float tuples; ``vt`` the vehicle's
+        time, s) unless the preferred source or a newer part says otherwise."""
         now = self._clock()
         with self._lock:
             if quaternion:
                 self._quat_source_t = now
             elif now - self._quat_source_t < PREFERRED_SOURCE_HOLD_S:
                 return
-            if self._att_n and 0.0 < self._att_vt - float(vehicle_time_s) < REORDER_WINDOW_S:
+            if self._att_n and 0.0 < self._att_vt - vt < REORDER_WINDOW_S:
                 self.counters.out_of_order += 1
                 return
             self._quat = quat_t
             self._rates = rates_t
-            self._att_t, self._att_vt = now, float(vehicle_time_s)
+            self._att_t, self._att_vt = now, vt
             self._att_n += 1
             if self._waiters:
                 self._cond.notify_all()
+
+    def attitude_quaternion(self, decoded) -> None:
+        """A decoded ATTITUDE_QUATERNION, as :func:`offboard.link.fastpath.decode_attitude_quaternion`
+        gives it: ``(time_boot_ms, quaternion, rates)``, plain floats. What :meth:`attitude` does,
+        without its conversions: the receive path calls this for every state datagram, on the
+        loop's path."""
+        t_ms, (qw, qx, qy, qz), rates_t = decoded
+        p, q, r = rates_t
+        n2 = qw * qw + qx * qx + qy * qy + qz * qz
+        if not (n2 >= 1e-12 and _isfinite(n2 + p + q + r)):
+            self.counters.rx_rejected += 1
+            return
+        n = _sqrt(n2)
+        self._store_attitude((qw / n, qx / n, qy / n, qz / n), rates_t, t_ms / 1000.0, True)
+
+    def local_position_ned(self, decoded) -> None:
+        """A decoded LOCAL_POSITION_NED, as :func:`offboard.link.fastpath.decode_local_position_ned`
+        gives it: ``(time_boot_ms, position, velocity)``, plain floats; :meth:`position` without
+        its conversions (see :meth:`attitude_quaternion`)."""
+        t_ms, p, v = decoded
+        if not _isfinite(p[0] + p[1] + p[2] + v[0] + v[1] + v[2]):
+            self.counters.rx_rejected += 1
+            return
+        self._store_position(p, v, t_ms / 1000.0, False)
 
     def attitude_euler(self, roll_rad, pitch_rad, yaw_rad, rates_frd_rad_s, vehicle_time_s):
         """ATTITUDE: Euler angles (3-2-1) and body rates."""
@@ -128,17 +157,22 @@ class StateAssembler:
         if not math.isfinite(p[0] + p[1] + p[2] + v[0] + v[1] + v[2]):
             self.counters.rx_rejected += 1
             return
+        self._store_position(p, v, float(vehicle_time_s), from_odometry)
+
+    def _store_position(self, p, v, vt: float, from_odometry: bool) -> None:
+        """Take a checked position and velocity (float tuples; ``vt`` the vehicle's time, s)
+        unless the preferred source or a newer part says otherwise."""
         now = self._clock()
         with self._lock:
             if not from_odometry:
                 self._lpn_t = now
             elif now - self._lpn_t < PREFERRED_SOURCE_HOLD_S:
                 return
-            if self._pos_n and 0.0 < self._pos_vt - float(vehicle_time_s) < REORDER_WINDOW_S:
+            if self._pos_n and 0.0 < self._pos_vt - vt < REORDER_WINDOW_S:
                 self.counters.out_of_order += 1
                 return
             self._pos, self._vel = p, v
-            self._pos_t, self._pos_vt = now, float(vehicle_time_s)
+            self._pos_t, self._pos_vt = now, vt
             self._pos_n += 1
             if self._waiters:
                 self._cond.notify_all()

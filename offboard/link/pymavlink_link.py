@@ -28,9 +28,12 @@ class PymavlinkLink(LinkCore):
             raise ValueError(f"busy_poll_s must be finite and >= 0, got {busy_poll_s}")
         self.busy_poll_s = float(busy_poll_s)
         self.arrivals = ArrivalClock()
+        self._taken_s: float | None = None    # when the last state wait_fresh returned was taken
         self.transport.handlers.append(self._on_message)
-        # The two state messages skip pymavlink's generic parser (offboard.link.fastpath).
-        self.transport.set_fast_handlers({31: self._on_attitude_quaternion, 32: self._on_local_position})
+        # The two state messages skip pymavlink's generic parser (offboard.link.fastpath) and go
+        # from the receive path straight into the assembler.
+        a = self.assembler
+        self.transport.set_fast_handlers({31: a.attitude_quaternion, 32: a.local_position_ned})
 
     # --- receiving -----------------------------------------------------------------------
 
@@ -52,14 +55,6 @@ class PymavlinkLink(LinkCore):
                        (msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_usec / 1e6,
                        int(msg.child_frame_id))
 
-    def _on_attitude_quaternion(self, decoded) -> None:
-        t_ms, q, w = decoded
-        self.assembler.attitude(q, w, t_ms / 1000.0)
-
-    def _on_local_position(self, decoded) -> None:
-        t_ms, p, v = decoded
-        self.assembler.position(p, v, t_ms / 1000.0)
-
     def wait_fresh(self, mark, timeout_s: float) -> StateSample | None:
         tr, a = self.transport, self.assembler
         if not tr.can_pump:
@@ -72,24 +67,32 @@ class PymavlinkLink(LinkCore):
         # measured slower than sleeping, and dearer: bench.loop_latency, 2026-12-18.)
         # Each read takes every frame waiting, so the state used is the newest one there.
         arrivals = self.arrivals
-        deadline = time.monotonic() + timeout_s
+        if self._taken_s is not None:
+            # The last state's time, noted here rather than between it and its setpoint.
+            arrivals.observe(self._taken_s)
+            self._taken_s = None
+        now = time.monotonic()
+        deadline = now + timeout_s
         spin = self.busy_poll_s
-        while not a.is_fresh(mark):
-            now = time.monotonic()
-            left = deadline - now
-            if left <= 0:
+        # The polling window only moves when a state is taken (observe): found once per wait.
+        poll_from, poll_to = arrivals.window(spin) if spin else (math.inf, -math.inf)
+        poll, fresh = tr.poll, a.is_fresh
+        while not fresh(mark):
+            if now >= deadline:
                 return None
-            if spin and arrivals.polling(now, spin):
-                if not tr.poll():
+            if poll_from <= now <= poll_to:
+                if not poll():
                     spin_yield()
-                continue
-            alarm = arrivals.alarm_s(spin) if spin else -math.inf
-            if alarm <= now or alarm - now >= left:
-                tr.pump(left)           # not polling: sleep until a datagram comes
-            elif not tr.pump(alarm - now):
-                arrivals.woke(alarm, time.monotonic())
+            else:
+                left = deadline - now
+                alarm = arrivals.alarm_s(spin) if spin else -math.inf
+                if alarm <= now or alarm - now >= left:
+                    tr.pump(left)           # not polling: sleep until a datagram comes
+                elif not tr.pump(alarm - now):
+                    arrivals.woke(alarm, time.monotonic())
+            now = time.monotonic()
         s = a.latest()
-        arrivals.observe(s.state.time_s)
+        self._taken_s = s.state.time_s
         return s
 
     # --- sending -------------------------------------------------------------------------

@@ -29,6 +29,7 @@ _FAST_DONE = object()
 # While a caller pumps the socket itself (Receiver.pump, from the loop's wait_fresh), the receive
 # thread stands aside until this long after the last pump (s).
 PUMP_HOLD_S = 0.1
+_monotonic, _wall = time.monotonic, time.time
 # What reading one frame may raise for reasons outside this program: a closed or failing socket
 # (OSError, ValueError on a closed descriptor) or a frame pymavlink's parser could not take.
 RECV_ERRORS = (OSError, ValueError, struct.error, mavlink.MAVError)
@@ -99,10 +100,77 @@ class Receiver:
     def poll(self) -> int:
         """Dispatch, in the calling thread, every frame that can be read now, without waiting;
         returns how many (see :meth:`pump`; a busy-polling loop calls this over and over)."""
-        self._pump_until = time.monotonic() + PUMP_HOLD_S
+        self._pump_until = _monotonic() + PUMP_HOLD_S
+        if self._hot():
+            return self._drain_hot() if self._poller.poll(0) else 0
         if not self._queued():
             return 0
         return self._drain(self._conn, probe=True)
+
+    def _hot(self) -> bool:
+        """Whether every datagram the socket holds is the vehicle's, for the lean decoder: UDP
+        kernel-filtered to the address taken for the vehicle (offboard.link.datagram), unsigned,
+        nothing left in pymavlink's parser. Then :meth:`_drain_hot` reads them."""
+        framer = self._framer
+        if framer is None or self._signed or not self._fast:
+            return False
+        to = framer.connected_to
+        if to is None or self._conn.mav.buf_len():
+            return False
+        adm = self.vehicle.admission
+        return adm is None or adm.vehicle == to
+
+    def _drain_hot(self) -> int:
+        """:meth:`_drain` where :meth:`_hot` holds: each datagram goes from the socket to its
+        fast handler (the state assembler) in this one loop, with the counts, the framer's
+        vehicle time and the deferred tlog frame :meth:`_fast_frame` keeps; a datagram that is
+        not a hot message from the vehicle, or that the decoder refuses, goes to pymavlink as in
+        :meth:`_drain`. Called when a datagram is waiting; returns how many were read."""
+        conn, framer, v = self._conn, self._framer, self.vehicle
+        ready, recv = self._poller.poll, conn.port.recv
+        fast, c, log = self._fast, self.counters, self.log
+        by_type = c.by_type
+        sysid, compid = v.target_system, v.target_component
+        n = 0
+        with self._rx_gate:
+            while n == 0 or ready(0):
+                try:
+                    data = recv(UDP_MAX_PACKET_LEN)
+                except OSError:        # a refused port (ICMP): the framer's path says what it means
+                    return self._drain_locked(conn, True, n)
+                n += 1
+                framer.vehicle_datagram()
+                entry = fast.get(fastpath.frame_msg_id(data))
+                decoded = None
+                if entry is not None and data[5] == sysid and data[6] == compid:
+                    decoder, key, handler = entry
+                    try:
+                        decoded = decoder(data)       # None for a frame it refuses (length, CRC)
+                    except Exception as e:  # a decoder that raises is a bug of ours, not bad input
+                        self._internal_error(f"the {key[3:]} decoder", e)
+                        continue
+                if decoded is None:
+                    # Not a hot message from the vehicle: pymavlink's, then whatever follows.
+                    try:
+                        msg = self._parse(conn, data)
+                    except RECV_ERRORS:
+                        c.rx_bad += 1
+                        return n
+                    except Exception as e:  # a bug of ours, not bad input (as in _drain_locked)
+                        self._internal_error("the receive path", e)
+                        return n
+                    if msg is not None:
+                        self._dispatch_safely(msg)
+                    return self._drain_locked(conn, True, n)
+                c.rx_messages += 1
+                by_type[key] = by_type.get(key, 0) + 1
+                try:
+                    handler(decoded)
+                except Exception as e:  # as in _dispatch: a bug, not bad input
+                    self._internal_error(f"the {key[3:]} handler", e)
+                if log.on_frame is not None:
+                    log.defer(data, _wall())
+        return n
 
     def _queued(self) -> bool:
         """Whether a read could return something: a datagram waits in the socket, or the parser
@@ -115,29 +183,37 @@ class Receiver:
     def _drain(self, conn, probe: bool = False) -> int:
         """Dispatch every frame that can be read now; how many. With ``probe`` (the pumping
         thread), a hot frame is followed by :meth:`_queued` instead of a read that may fail."""
-        fast = self.can_pump
-        n = 0
         with self._rx_gate:
-            while True:
-                try:
-                    msg = self._recv_fast(conn) if fast else conn.recv_msg()
-                except RECV_ERRORS:  # a closed socket, or a frame pymavlink could not take: count, keep going
-                    self.counters.rx_bad += 1
+            return self._drain_locked(conn, probe)
+
+    def _drain_locked(self, conn, probe: bool, n: int = 0) -> int:
+        """:meth:`_drain` with the reader's gate held; ``n`` frames were dispatched before."""
+        fast = self.can_pump
+        while True:
+            try:
+                msg = self._recv_fast(conn) if fast else conn.recv_msg()
+            except RECV_ERRORS:  # a closed socket, or a frame pymavlink could not take: count, keep going
+                self.counters.rx_bad += 1
+                return n
+            except Exception as e:  # a bug of ours, not bad input: said, not counted as garbage
+                self._internal_error("the receive path", e)
+                return n
+            if msg is None:
+                return n
+            n += 1
+            if msg is _FAST_DONE:
+                if probe and not self._queued():
                     return n
-                except Exception as e:  # a bug of ours, not bad input: said, not counted as garbage
-                    self._internal_error("the receive path", e)
-                    return n
-                if msg is None:
-                    return n
-                n += 1
-                if msg is _FAST_DONE:
-                    if probe and not self._queued():
-                        return n
-                    continue
-                try:
-                    self._dispatch(msg)
-                except Exception as e:  # tracking, admission, an EVENT handler, the log sink: a bug, said
-                    self._internal_error(f"dispatching {msg.get_type()}", e)
+                continue
+            self._dispatch_safely(msg)
+
+    def _dispatch_safely(self, msg) -> None:
+        """:meth:`_dispatch`, an exception of ours said (tracking, admission, an EVENT handler,
+        the log sink: a bug), so the reader goes on."""
+        try:
+            self._dispatch(msg)
+        except Exception as e:
+            self._internal_error(f"dispatching {msg.get_type()}", e)
 
     def run(self, stop: threading.Event) -> None:
         """The receive thread's body, until ``stop`` is set (standing aside while a caller pumps)."""
@@ -242,6 +318,12 @@ class Receiver:
             return None       # nothing came and nothing is left to parse (a busy poll's usual case)
         if data and self._fast_frame(conn, data):
             return _FAST_DONE
+        return self._parse(conn, data)
+
+    @staticmethod
+    def _parse(conn, data: bytes):
+        """pymavlink's parser on ``data`` (b"": on what it still holds), as ``recv_msg`` would:
+        a message, or None."""
         if data and conn.first_byte:
             conn.auto_mavlink_version(data)
         msg = conn.mav.parse_char(data)

@@ -6,8 +6,8 @@ computed from them has left, at the next frame sent, not between their arrival a
 """
 from __future__ import annotations
 
-import threading
 import time
+from collections import deque
 
 from .interface import FrameSink
 
@@ -17,8 +17,11 @@ class FrameLog:
 
     def __init__(self, on_frame: FrameSink | None):
         self.on_frame = on_frame
-        self._pending: list[tuple[bytes, float]] = []   # hot frames not yet handed on (see defer)
-        self._lock = threading.Lock()
+        # Hot frames not yet handed on (see defer), oldest first. A deque: its append and
+        # popleft are atomic, so the receive path adds to it without taking a lock.
+        self._pending: deque[tuple[bytes, float]] = deque()
+        # Bound once: defer runs for every state datagram, on the loop's path.
+        self._append = self._pending.append
 
     def frame(self, buf) -> None:
         """Hand one frame sent or received (not a deferred hot one) to ``on_frame``, after the
@@ -30,14 +33,14 @@ class FrameLog:
 
     def defer(self, data: bytes, t_wall: float) -> None:
         """A hot frame received at ``t_wall`` (s), handed on at the next :meth:`frame` or :meth:`flush`."""
-        with self._lock:
-            self._pending.append((data, t_wall))
+        self._append((data, t_wall))
 
     def flush(self) -> None:
         """Hand the deferred hot frames to ``on_frame``, in arrival order, each with its arrival time."""
-        if not self._pending:
-            return
-        with self._lock:
-            pending, self._pending = self._pending, []
-        for data, t_wall in pending:
+        pending = self._pending
+        while pending:
+            try:
+                data, t_wall = pending.popleft()
+            except IndexError:      # another thread flushing took the last one
+                return
             self.on_frame(data, t_wall)
