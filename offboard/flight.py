@@ -54,6 +54,7 @@ from . import trajectory as traj_mod
 from .controller import Controller, ControllerError, StepInfo
 from .envelope import FlightConfig, Home, check_envelope, tilt_from_quat, trajectory_outside
 from .link import CommandResult, Link, LinkError, NoHeartbeatError, VehicleStatus
+from .link.arrival import TimerSlack
 from .link.assembler import StateSample
 from .link.encode import NotFiniteSetpoint, idle_setpoint
 from .link.px4 import CAP_FTP, PX4_STACK, ack_name, version_string
@@ -628,7 +629,9 @@ class Flight:
         state, one :meth:`_step`."""
         self._start_loop(first)
         try:
-            with GarbageOffPath() as garbage:
+            # The loop's thread: no collection between a state and its setpoint, and timed
+            # wakes (a poll window's alarm, the pacer's tick) on time.
+            with GarbageOffPath() as garbage, TimerSlack():
                 mark = None
                 while True:
                     garbage.collect()

@@ -10,8 +10,10 @@ Times are ``time.monotonic()`` seconds.
 """
 from __future__ import annotations
 
+import ctypes
 import math
 import os
+import sys
 
 # Intervals between states longer than this (s) are gaps (a pause, a reconnect), not the
 # stream's period, and do not move the estimate.
@@ -33,6 +35,45 @@ def spin_yield() -> None:
 
 
 _sched_yield = getattr(os, "sched_yield", lambda: None)
+
+# prctl(2) options (Linux): the calling thread's timer slack, in ns.
+PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
+# The slack the loop's thread asks for (ns): Linux lets a timed sleep (select, poll, nanosleep)
+# end up to the thread's slack late, 50 µs by default, to batch wake-ups; a wait that wakes
+# shortly before a state is due needs its alarm on time.
+LOOP_TIMER_SLACK_NS = 1000
+
+
+def _prctl():
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _prctl()
+
+
+class TimerSlack:
+    """``with TimerSlack():`` the calling thread's timed sleeps end within ``slack_ns`` of when
+    they were asked to (Linux; elsewhere nothing changes); the thread's own slack is back after.
+    Per thread: the loop's thread uses it, the receive and heartbeat threads keep the default."""
+
+    def __init__(self, slack_ns: int = LOOP_TIMER_SLACK_NS):
+        self.slack_ns = int(slack_ns)
+        self._before: int | None = None
+
+    def __enter__(self) -> "TimerSlack":
+        if _PRCTL is not None:
+            before = _PRCTL(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+            if before > 0 and _PRCTL(PR_SET_TIMERSLACK, self.slack_ns, 0, 0, 0) == 0:
+                self._before = before
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._before is not None:
+            _PRCTL(PR_SET_TIMERSLACK, self._before, 0, 0, 0)
+            self._before = None
 
 
 class ArrivalClock:
@@ -76,13 +117,14 @@ class ArrivalClock:
             return -math.inf
         return self.due_s + self.period_s
 
-    def window(self, before_s: float) -> tuple[float, float]:
+    def window(self, before_s: float, after_s: float | None = None) -> tuple[float, float]:
         """When a busy-polling wait should poll: from ``before_s`` before the next state is due
-        until one period after it. Outside that (the period not known yet, or the state late by
-        a whole period: lost, or the vehicle gone) it should sleep until a datagram comes, so a
-        dead link does not spin a core. (-inf, -inf) while the period is unknown."""
+        until ``after_s`` after it (None: one period). Outside that (the period not known yet,
+        or the state late by a whole period: lost, or the vehicle gone) it should sleep until a
+        datagram comes, so a dead link does not spin a core. (-inf, -inf) while the period is
+        unknown."""
         nxt = self.next_s()
-        return nxt - before_s, nxt + (self.period_s or 0.0)
+        return nxt - before_s, nxt + (self.period_s or 0.0 if after_s is None else after_s)
 
     def polling(self, now_s: float, before_s: float) -> bool:
         """Whether a busy-polling wait should poll at ``now_s`` (see :meth:`window`)."""

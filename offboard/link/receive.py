@@ -92,9 +92,12 @@ class Receiver:
         if n:
             return n
         try:
-            select.select((self._conn.port,), (), (), max(0.0, timeout_s))
+            readable, _, _ = select.select((self._conn.port,), (), (), max(0.0, timeout_s))
         except (OSError, ValueError):
             return 0
+        if readable and self._hot():
+            return self._drain_hot()
+        # (Nothing came: the framer's path, which also notices a vehicle gone quiet.)
         return self._drain(self._conn, probe=True)
 
     def poll(self) -> int:
