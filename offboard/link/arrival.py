@@ -14,6 +14,7 @@ import ctypes
 import math
 import os
 import sys
+import time
 
 # Intervals between states longer than this (s) are gaps (a pause, a reconnect), not the
 # stream's period, and do not move the estimate.
@@ -25,6 +26,14 @@ LATE_SMOOTHING = 0.05
 # earlier, within these bounds.
 WAKE_LATE_SMOOTHING = 0.1
 MAX_WAKE_LATE_S = 300e-6
+# The default wait's polling (PollBudget): the loop's thread may use this share of a core, its
+# own work included; the window opens POLL_BEFORE_S before the state is due and is at most
+# MAX_POLL_WINDOW_S long. BUDGET_GAIN: how much of a period's spare (or overdrawn) CPU time
+# moves the window.
+DEFAULT_CPU_SHARE = 0.25
+POLL_BEFORE_S = 20e-6
+MAX_POLL_WINDOW_S = 400e-6
+BUDGET_GAIN = 0.05
 
 
 def spin_yield() -> None:
@@ -140,3 +149,29 @@ class ArrivalClock:
         """A timed sleep meant to end at ``asked_s`` returned (without a datagram) at ``now_s``."""
         late = min(max(now_s - asked_s, 0.0), MAX_WAKE_LATE_S)
         self.wake_late_s += WAKE_LATE_SMOOTHING * (late - self.wake_late_s)
+
+
+class PollBudget:
+    """How long a wait that does not busy-poll may still poll around each state's arrival: what
+    ``cpu_share`` of a core leaves after the loop's own work. Learnt from the calling thread's CPU
+    time (``time.thread_time``, user and system) between successive waits, one a period: a period
+    that used less than its share widens the window, one that used more narrows it, by
+    ``BUDGET_GAIN`` of the difference. At 1 kHz, where the step itself takes most of a quarter
+    core, the window stays short; at 250 Hz it opens to :data:`MAX_POLL_WINDOW_S`."""
+
+    def __init__(self, cpu_share: float = DEFAULT_CPU_SHARE, clock=time.thread_time):
+        self.cpu_share = cpu_share
+        self.window_s = 0.0
+        self._clock = clock
+        self._last_s: float | None = None
+
+    def update(self, period_s: float | None) -> float:
+        """Called at each wait (once a period); the window (s) this wait may poll."""
+        now = self._clock()
+        if self._last_s is not None and period_s:
+            used = now - self._last_s
+            if used < 10.0 * period_s:      # not a pause between flights
+                w = self.window_s + BUDGET_GAIN * (self.cpu_share * period_s - used)
+                self.window_s = min(MAX_POLL_WINDOW_S, max(0.0, w))
+        self._last_s = now
+        return self.window_s

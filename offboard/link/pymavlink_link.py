@@ -11,7 +11,7 @@ import math
 import time
 
 from ..state import Setpoint
-from .arrival import ArrivalClock, spin_yield
+from .arrival import POLL_BEFORE_S, ArrivalClock, PollBudget, spin_yield
 from .assembler import StateSample
 from .core import LinkCore
 from .encode import encode_setpoint, setpoint_frame
@@ -28,6 +28,9 @@ class PymavlinkLink(LinkCore):
             raise ValueError(f"busy_poll_s must be finite and >= 0, got {busy_poll_s}")
         self.busy_poll_s = float(busy_poll_s)
         self.arrivals = ArrivalClock()
+        # Without busy polling, the wait still polls around each state for what a quarter core
+        # leaves after the loop's own work (None: never; it sleeps until a datagram comes).
+        self.poll_budget: PollBudget | None = PollBudget()
         self._taken_s: float | None = None    # when the last state wait_fresh returned was taken
         self.transport.handlers.append(self._on_message)
         # The two state messages skip pymavlink's generic parser (offboard.link.fastpath) and go
@@ -63,8 +66,8 @@ class PymavlinkLink(LinkCore):
         # that sleeps in select costs 50-150 µs on a VM (bench/loop_latency.py's
         # vehicle_wake_us measures it on the other end), more than the rest of the step; busy
         # polling from busy_poll_s before the state is due (ArrivalClock) takes that off the
-        # path, for that share of a core. (A short window around each state by default was
-        # measured slower than sleeping, and dearer: bench.loop_latency, 2026-12-18.)
+        # path, for that share of a core. Without it, the wait polls from POLL_BEFORE_S before
+        # the state is due for what the CPU budget leaves (PollBudget), then sleeps in select.
         # Each read takes every frame waiting, so the state used is the newest one there.
         arrivals = self.arrivals
         if self._taken_s is not None:
@@ -75,7 +78,14 @@ class PymavlinkLink(LinkCore):
         deadline = now + timeout_s
         spin = self.busy_poll_s
         # The polling window only moves when a state is taken (observe): found once per wait.
-        poll_from, poll_to = arrivals.window(spin) if spin else (math.inf, -math.inf)
+        poll_from, poll_to = math.inf, -math.inf
+        if spin:
+            poll_from, poll_to = arrivals.window(spin)
+        elif self.poll_budget is not None:
+            w = self.poll_budget.update(arrivals.period_s)
+            if w > POLL_BEFORE_S:
+                spin = POLL_BEFORE_S
+                poll_from, poll_to = arrivals.window(spin, w - spin)
         poll, fresh = tr.poll, a.is_fresh
         while not fresh(mark):
             if now >= deadline:
