@@ -114,3 +114,42 @@ def test_a_lost_state_counts_as_two_periods():
         c.observe(t)
     assert c.period_s == pytest.approx(0.001, rel=1e-6)
     assert c.next_s() == pytest.approx(0.006)
+
+
+def test_poll_budget_opens_the_window_with_spare_cpu_and_closes_it_when_overdrawn():
+    from offboard.link.arrival import BUDGET_GAIN, MAX_POLL_WINDOW_S, PollBudget
+    cpu = [0.0]
+    budget = PollBudget(cpu_share=0.25, clock=lambda: cpu[0])
+    period = 0.004
+    assert budget.update(period) == 0.0            # the first wait has nothing to go on
+    for _ in range(2000):                           # 0.2 ms of work a 4 ms period: 0.8 ms to spare
+        cpu[0] += 0.0002 + budget.window_s
+        budget.update(period)
+    assert budget.window_s == MAX_POLL_WINDOW_S     # capped
+    for _ in range(2000):                           # work alone overdraws a quarter of 1 ms
+        cpu[0] += 0.0003 + budget.window_s
+        budget.update(0.001)
+    assert budget.window_s == 0.0
+    # In between it settles where work and polling use the share: 0.15 ms of work a 1 ms period.
+    for _ in range(5000):
+        cpu[0] += 0.00015 + budget.window_s
+        budget.update(0.001)
+    assert budget.window_s == pytest.approx(0.0001, abs=0.2 * BUDGET_GAIN * 0.001)
+    # A pause between flights (many periods without a wait) moves nothing.
+    w = budget.window_s
+    cpu[0] += 1.0
+    budget.update(0.001)
+    assert budget.window_s == w
+    assert budget.update(None) == w                 # period unknown: nothing learnt
+
+
+def test_timer_slack_is_set_for_the_thread_and_given_back():
+    import sys
+
+    from offboard.link import arrival
+    if not sys.platform.startswith("linux") or arrival._PRCTL is None:
+        pytest.skip("timer slack is Linux's")
+    before = arrival._PRCTL(arrival.PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    with arrival.TimerSlack(2000):
+        assert arrival._PRCTL(arrival.PR_GET_TIMERSLACK, 0, 0, 0, 0) == 2000
+    assert arrival._PRCTL(arrival.PR_GET_TIMERSLACK, 0, 0, 0, 0) == before
