@@ -135,14 +135,15 @@ class Receiver:
         by_type = c.by_type
         sysid, compid = v.target_system, v.target_component
         n = 0
+        defer = log.defer
         with self._rx_gate:
+            framer.vehicle_datagram()     # for all read here: they come within microseconds
             while n == 0 or ready(0):
                 try:
                     data = recv(UDP_MAX_PACKET_LEN)
                 except OSError:        # a refused port (ICMP): the framer's path says what it means
                     return self._drain_locked(conn, True, n)
                 n += 1
-                framer.vehicle_datagram()
                 entry = fast.get(fastpath.frame_msg_id(data))
                 decoded = None
                 if entry is not None and data[5] == sysid and data[6] == compid:
@@ -172,7 +173,7 @@ class Receiver:
                 except Exception as e:  # as in _dispatch: a bug, not bad input
                     self._internal_error(f"the {key[3:]} handler", e)
                 if log.on_frame is not None:
-                    log.defer(data, _wall())
+                    defer(data, _wall())
         return n
 
     def _queued(self) -> bool:
