@@ -72,6 +72,17 @@ def test_loop_latency_runs_a_before_tree_beside_this_one(tmp_path):
 
 
 @pytest.mark.timeout(HANG_GUARD_S)
+def test_hot_path_steps_smoke(tmp_path):
+    doc = smoke("hot_path_steps", tmp_path)
+    assert doc["smoke"] is True and doc["states"] > 0
+    steps = {s["step"]: s for s in doc["steps"]}
+    assert set(steps) == {"empty poll", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "snapshot", "controller", "send"}
+    for s in steps.values():      # every state was measured on both sides
+        assert s["offboard_us"]["n"] == s["lean_us"]["n"] == doc["states"]
+        assert finite_positive(s["offboard_us"]["p50"]) and finite_positive(s["lean_us"]["p50"])
+
+
+@pytest.mark.timeout(HANG_GUARD_S)
 def test_loop_steadiness_smoke(tmp_path):
     doc = smoke("loop_steadiness", tmp_path)
     assert doc["duration_s"] == 2.0 and doc["rate_hz"] == 1000.0
