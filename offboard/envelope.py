@@ -68,7 +68,9 @@ class FlightConfig:
     connect_timeout_s: float = key("float", 15.0, positive)
     arm_timeout_s: float = key("float", 10.0, positive)
     # Poll the link without sleeping from this long (µs) before each state is due (pymavlink
-    # link); 0 sleeps until a datagram comes. Costs about busy_poll_us x rate of a core.
+    # link); 0 sleeps until a datagram comes, polling only around each state for what a quarter
+    # core leaves after the loop's work (link.arrival.PollBudget). Costs about busy_poll_us x
+    # rate of a core.
     busy_poll_us: float = key("float", 0.0, in_range(0.0, 1e6))
     # The reference path is checked against the envelope before anything arms. false flies a
     # path that leaves it, for the in-flight envelope failsafe to stop (its tests): said loudly.

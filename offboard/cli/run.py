@@ -88,7 +88,8 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    "state (use it against a simulator in lockstep or faster than real time)")
     p.add_argument("--busy-poll-us", type=float, metavar="US",
                    help="poll the link without sleeping from US microseconds before each state is due "
-                   "(pymavlink link; default: [flight] busy_poll_us, 0 = sleep until a datagram comes). "
+                   "(pymavlink link; default: [flight] busy_poll_us, 0 = sleep until a datagram comes, polling "
+                   "around each state only for what a quarter core leaves). "
                    "Waking from sleep costs about 100 us on a VM; a value >= the period spins a whole core")
     p.add_argument("--no-feedforward", action="store_true",
                    help="drop the trajectory feedforward (to compare tracking with and without)")
