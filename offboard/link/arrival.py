@@ -10,8 +10,11 @@ Times are ``time.monotonic()`` seconds.
 """
 from __future__ import annotations
 
+import ctypes
 import math
 import os
+import sys
+import time
 
 # Intervals between states longer than this (s) are gaps (a pause, a reconnect), not the
 # stream's period, and do not move the estimate.
@@ -23,6 +26,14 @@ LATE_SMOOTHING = 0.05
 # earlier, within these bounds.
 WAKE_LATE_SMOOTHING = 0.1
 MAX_WAKE_LATE_S = 300e-6
+# The default wait's polling (PollBudget): the loop's thread may use this share of a core, its
+# own work included; the window opens POLL_BEFORE_S before the state is due and is at most
+# MAX_POLL_WINDOW_S long. BUDGET_GAIN: how much of a period's spare (or overdrawn) CPU time
+# moves the window.
+DEFAULT_CPU_SHARE = 0.25
+POLL_BEFORE_S = 20e-6
+MAX_POLL_WINDOW_S = 400e-6
+BUDGET_GAIN = 0.05
 
 
 def spin_yield() -> None:
@@ -33,6 +44,45 @@ def spin_yield() -> None:
 
 
 _sched_yield = getattr(os, "sched_yield", lambda: None)
+
+# prctl(2) options (Linux): the calling thread's timer slack, in ns.
+PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
+# The slack the loop's thread asks for (ns): Linux lets a timed sleep (select, poll, nanosleep)
+# end up to the thread's slack late, 50 µs by default, to batch wake-ups; a wait that wakes
+# shortly before a state is due needs its alarm on time.
+LOOP_TIMER_SLACK_NS = 1000
+
+
+def _prctl():
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _prctl()
+
+
+class TimerSlack:
+    """``with TimerSlack():`` the calling thread's timed sleeps end within ``slack_ns`` of when
+    they were asked to (Linux; elsewhere nothing changes); the thread's own slack is back after.
+    Per thread: the loop's thread uses it, the receive and heartbeat threads keep the default."""
+
+    def __init__(self, slack_ns: int = LOOP_TIMER_SLACK_NS):
+        self.slack_ns = int(slack_ns)
+        self._before: int | None = None
+
+    def __enter__(self) -> "TimerSlack":
+        if _PRCTL is not None:
+            before = _PRCTL(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+            if before > 0 and _PRCTL(PR_SET_TIMERSLACK, self.slack_ns, 0, 0, 0) == 0:
+                self._before = before
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._before is not None:
+            _PRCTL(PR_SET_TIMERSLACK, self._before, 0, 0, 0)
+            self._before = None
 
 
 class ArrivalClock:
@@ -76,13 +126,19 @@ class ArrivalClock:
             return -math.inf
         return self.due_s + self.period_s
 
-    def polling(self, now_s: float, before_s: float) -> bool:
-        """Whether a busy-polling wait should poll at ``now_s``: from ``before_s`` before the
-        next state is due until one period after it. Outside that (the period not known yet, or
-        the state late by a whole period: lost, or the vehicle gone) it should sleep until a
-        datagram comes, so a dead link does not spin a core."""
+    def window(self, before_s: float, after_s: float | None = None) -> tuple[float, float]:
+        """When a busy-polling wait should poll: from ``before_s`` before the next state is due
+        until ``after_s`` after it (None: one period). Outside that (the period not known yet,
+        or the state late by a whole period: lost, or the vehicle gone) it should sleep until a
+        datagram comes, so a dead link does not spin a core. (-inf, -inf) while the period is
+        unknown."""
         nxt = self.next_s()
-        return nxt - before_s <= now_s <= nxt + (self.period_s or 0.0)
+        return nxt - before_s, nxt + (self.period_s or 0.0 if after_s is None else after_s)
+
+    def polling(self, now_s: float, before_s: float) -> bool:
+        """Whether a busy-polling wait should poll at ``now_s`` (see :meth:`window`)."""
+        lo, hi = self.window(before_s)
+        return lo <= now_s <= hi
 
     def alarm_s(self, before_s: float) -> float:
         """When a wait that polls from ``before_s`` before the next state should wake from its
@@ -93,3 +149,29 @@ class ArrivalClock:
         """A timed sleep meant to end at ``asked_s`` returned (without a datagram) at ``now_s``."""
         late = min(max(now_s - asked_s, 0.0), MAX_WAKE_LATE_S)
         self.wake_late_s += WAKE_LATE_SMOOTHING * (late - self.wake_late_s)
+
+
+class PollBudget:
+    """How long a wait that does not busy-poll may still poll around each state's arrival: what
+    ``cpu_share`` of a core leaves after the loop's own work. Learnt from the calling thread's CPU
+    time (``time.thread_time``, user and system) between successive waits, one a period: a period
+    that used less than its share widens the window, one that used more narrows it, by
+    ``BUDGET_GAIN`` of the difference. At 1 kHz, where the step itself takes most of a quarter
+    core, the window stays short; at 250 Hz it opens to :data:`MAX_POLL_WINDOW_S`."""
+
+    def __init__(self, cpu_share: float = DEFAULT_CPU_SHARE, clock=time.thread_time):
+        self.cpu_share = cpu_share
+        self.window_s = 0.0
+        self._clock = clock
+        self._last_s: float | None = None
+
+    def update(self, period_s: float | None) -> float:
+        """Called at each wait (once a period); the window (s) this wait may poll."""
+        now = self._clock()
+        if self._last_s is not None and period_s:
+            used = now - self._last_s
+            if used < 10.0 * period_s:      # not a pause between flights
+                w = self.window_s + BUDGET_GAIN * (self.cpu_share * period_s - used)
+                self.window_s = min(MAX_POLL_WINDOW_S, max(0.0, w))
+        self._last_s = now
+        return self.window_s
