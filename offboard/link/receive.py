@@ -125,17 +125,15 @@ class Receiver:
 
     def _drain_hot(self) -> int:
         """:meth:`_drain` where :meth:`_hot` holds: each datagram goes from the socket to its
-        fast handler (the state assembler) in this one loop, with the counts, the framer's
-        vehicle time and the deferred tlog frame :meth:`_fast_frame` keeps; a datagram that is
+        fast handler (the state assembler) in this one loop (:meth:`_take_hot`, as for
+        :meth:`_fast_frame`), the framer's vehicle time noted once; a datagram that is
         not a hot message from the vehicle, or that the decoder refuses, goes to pymavlink as in
         :meth:`_drain`. Called when a datagram is waiting; returns how many were read."""
         conn, framer, v = self._conn, self._framer, self.vehicle
         ready, recv = self._poller.poll, conn.port.recv
-        fast, c, log = self._fast, self.counters, self.log
-        by_type = c.by_type
+        fast, c = self._fast, self.counters
         sysid, compid = v.target_system, v.target_component
         n = 0
-        defer = log.defer
         with self._rx_gate:
             framer.vehicle_datagram()     # for all read here: they come within microseconds
             while n == 0 or ready(0):
@@ -145,35 +143,20 @@ class Receiver:
                     return self._drain_locked(conn, True, n)
                 n += 1
                 entry = fast.get(fastpath.frame_msg_id(data))
-                decoded = None
-                if entry is not None and data[5] == sysid and data[6] == compid:
-                    decoder, key, handler = entry
-                    try:
-                        decoded = decoder(data)       # None for a frame it refuses (length, CRC)
-                    except Exception as e:  # a decoder that raises is a bug of ours, not bad input
-                        self._internal_error(f"the {key[3:]} decoder", e)
-                        continue
-                if decoded is None:
-                    # Not a hot message from the vehicle: pymavlink's, then whatever follows.
-                    try:
-                        msg = self._parse(conn, data)
-                    except RECV_ERRORS:
-                        c.rx_bad += 1
-                        return n
-                    except Exception as e:  # a bug of ours, not bad input (as in _drain_locked)
-                        self._internal_error("the receive path", e)
-                        return n
-                    if msg is not None:
-                        self._dispatch_safely(msg)
-                    return self._drain_locked(conn, True, n)
-                c.rx_messages += 1
-                by_type[key] = by_type.get(key, 0) + 1
+                if entry is not None and data[5] == sysid and data[6] == compid and self._take_hot(entry, data):
+                    continue
+                # Not a hot message from the vehicle: pymavlink's, then whatever follows.
                 try:
-                    handler(decoded)
-                except Exception as e:  # as in _dispatch: a bug, not bad input
-                    self._internal_error(f"the {key[3:]} handler", e)
-                if log.on_frame is not None:
-                    defer(data, _wall())
+                    msg = self._parse(conn, data)
+                except RECV_ERRORS:
+                    c.rx_bad += 1
+                    return n
+                except Exception as e:  # a bug of ours, not bad input (as in _drain_locked)
+                    self._internal_error("the receive path", e)
+                    return n
+                if msg is not None:
+                    self._dispatch_safely(msg)
+                return self._drain_locked(conn, True, n)
         return n
 
     def _queued(self) -> bool:
@@ -347,12 +330,37 @@ class Receiver:
         adm = v.admission
         if adm is not None and framer.addr != adm.vehicle:
             return False       # not (yet) from the address taken for the vehicle: admission's
+        if not self._take_hot(entry, data):
+            return False
+        if framer is not None:
+            framer.vehicle_seen()       # as for any frame from the vehicle
+        return True
+
+    def _take_hot(self, entry, data: bytes) -> bool:
+        """A hot message from the vehicle (``entry``: its fast decoder, count key and handler):
+        decoded, counted, handed to its handler, its tlog frame deferred. False when the decoder
+        refuses it (length, CRC): pymavlink's then; True when taken, or when the decoder raised
+        (a bug of ours, said)."""
         decoder, key, handler = entry
         try:
             decoded = decoder(data)       # None for a frame it refuses (length, CRC): garbage
         except Exception as e:  # a decoder that raises is a bug of ours, not bad input
             self._internal_error(f"the {key[3:]} decoder", e)
             return True
+        if decoded is None:
+            return False
+        c = self.counters
+        c.rx_messages += 1
+        by_type = c.by_type
+        by_type[key] = by_type.get(key, 0) + 1
+        try:
+            handler(decoded)
+        except Exception as e:  # as in _dispatch: a bug, not bad input
+            self._internal_error(f"the {key[3:]} handler", e)
+        log = self.log
+        if log.on_frame is not None:
+            log.defer(data, _wall())
+        return True
         if decoded is None:
             return False
         t_wall = time.time()
