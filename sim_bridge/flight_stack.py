@@ -400,7 +400,6 @@ class FlightStack:
             self.params[self.hover_thrust_param] = round(self.ctl.mass_kg * self.ctl.g / self.ctl.max_collective_n, 4)
         self.mode = "AUTO.LOITER"
         self.mode_after_disarm = self.mode   # PX4's UserModeIntention::_nav_state_after_disarming
-        self.mode_by_user = True             # the mode is one a command asked for, not a failsafe's
         self.armed = False
         self.failsafe = False
         self.crashed = False
@@ -479,7 +478,6 @@ class FlightStack:
             self.hold_yaw = _yaw_of((e.qw, e.qx, e.qy, e.qz))
 
     def set_mode(self, mode: str, reason: str = "") -> None:
-        self.mode_by_user = False
         if mode != self.mode:
             self.mode = mode
             self.note(SEV_INFO, f"Mode {mode}{': ' + reason if reason else ''}")
@@ -492,7 +490,6 @@ class FlightStack:
         """A mode a user (a command) asked for. As PX4's UserModeIntention::change: one that allows
         arming (not a land, return or take-off) becomes the mode the vehicle goes back to on disarm."""
         self.set_mode(mode)
-        self.mode_by_user = True
         if mode not in MODES_PREVENTING_ARMING:
             self.mode_after_disarm = mode
 
@@ -510,10 +507,10 @@ class FlightStack:
         self.failsafe_hold_until = None
         self.ctl.reset()
         self.note(SEV_INFO, f"Disarmed{': ' + why if why else ''}")
-        if self.reverts_mode_on_disarm and self.mode_by_user and self.mode != self.mode_after_disarm:
-            # PX4 (UserModeIntention::onDisarm): landed and disarmed in an AUTO.LAND it was asked
-            # for, its HEARTBEAT shows the mode asked before (OFFBOARD after an offboard flight),
-            # with no "Mode" text. After a failsafe's AUTO.LAND it stays (not seen on PX4 yet).
+        if self.reverts_mode_on_disarm and self.mode != self.mode_after_disarm:
+            # PX4 (UserModeIntention::onDisarm): landed and disarmed in AUTO.LAND, asked for or a
+            # failsafe's (an RTL after the offboard loss), its HEARTBEAT shows the last mode a
+            # command asked for that allows arming (OFFBOARD after an offboard flight), no "Mode" text.
             self.mode = self.mode_after_disarm
             self._capture_hold()
 

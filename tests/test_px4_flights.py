@@ -175,8 +175,12 @@ def test_px4_takes_over_when_the_controller_is_killed_mid_flight(px4_sitl, tmp_p
             proc.kill()
     modes = heartbeat_modes(px4_sitl, 8.0)
     print(f"\nmeasured PX4 modes after the kill: {[(m.name, a) for m, a in modes]}")
-    assert modes and modes[-1][0].main != MAIN_OFFBOARD, "PX4 stayed in OFFBOARD without setpoints"
-    assert modes[-1][0].name in ("AUTO.RTL", "AUTO.LAND", "AUTO.LOITER")       # its offboard-loss failsafe
+    armed = [mode for mode, is_armed in modes if is_armed]
+    assert armed and armed[-1].main != MAIN_OFFBOARD, "PX4 stayed in OFFBOARD without setpoints"
+    assert armed[-1].name in ("AUTO.RTL", "AUTO.LAND", "AUTO.LOITER")       # its offboard-loss failsafe
+    # When its RTL has landed it within the watch and it disarmed, PX4 shows OFFBOARD again, disarmed
+    # (UserModeIntention::onDisarm: the last mode asked for that allows arming; seen here).
+    assert modes[-1][0].main != MAIN_OFFBOARD or not modes[-1][1], "PX4 armed in OFFBOARD without setpoints"
 
 
 def test_px4_geofence_breach_fails_safe(px4_sitl, tmp_path):

@@ -130,7 +130,8 @@ def test_hard_landing_is_a_crash_reported_and_disarmed():
 def test_disarmed_after_its_land_mode_it_goes_back_to_the_mode_asked_before_as_px4():
     """PX4 SITL, seen in its ULog (vehicle_status): nav_state 18 (AUTO.LAND) armed, then 14
     (OFFBOARD) disarmed in the same update, at "Disarmed by landing" (UserModeIntention::onDisarm).
-    A failsafe's mode is not a user's: it changes nothing of that."""
+    A failsafe's mode is not a user's: after its AUTO.LAND the same (PX4 SITL after the offboard
+    loss's RTL: OFFBOARD, disarmed)."""
     v = load_config(ROOT / "configs" / "x500.toml").vehicle
     fs = armed_offboard(v)
     fs.landed, fs.has_flown = False, True
@@ -140,6 +141,12 @@ def test_disarmed_after_its_land_mode_it_goes_back_to_the_mode_asked_before_as_p
     fs.tick(BodyState(t_s=0.004 + fs.params["COM_DISARM_LAND"] + 0.01), True, False)
     assert not fs.armed and fs.mode == "OFFBOARD"
     assert [text for _, text in fs.events[said:]] == ["Landing detected", "Disarmed: landed"]
+    fs = armed_offboard(v)
+    fs.landed, fs.has_flown = False, True
+    fs.set_mode("AUTO.LAND", "failsafe")
+    fs.tick(BodyState(t_s=0.004), True, False)
+    fs.tick(BodyState(t_s=0.004 + fs.params["COM_DISARM_LAND"] + 0.01), True, False)
+    assert not fs.armed and fs.mode == "OFFBOARD"
 
 
 def test_arducopter_stays_in_land_after_it_disarms_there():

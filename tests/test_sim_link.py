@@ -330,7 +330,9 @@ def test_offboard_arming_rules_and_loss_failsafe(start_sim):
     assert c.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == M.MAV_LANDED_STATE_LANDING, 5.0)
     assert saw_text(c, "Mode AUTO.LAND: failsafe")
     hb = c.wait("HEARTBEAT", lambda m: not m.base_mode & 128, 20.0)
-    assert hb is not None and px4_mode(hb.custom_mode) == "AUTO.LAND"
+    # Disarmed on the ground, PX4 shows the mode last asked for again (UserModeIntention::onDisarm;
+    # PX4 SITL after its offboard-loss RTL: OFFBOARD, disarmed).
+    assert hb is not None and px4_mode(hb.custom_mode) == "OFFBOARD"
     st = sim.wait_status(lambda s: not s["armed"] and s["landed"])
     assert st["position_ned_m"][2] == 0.0 and not st["crashed"]
 
