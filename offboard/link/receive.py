@@ -361,20 +361,3 @@ class Receiver:
         if log.on_frame is not None:
             log.defer(data, _wall())
         return True
-        if decoded is None:
-            return False
-        t_wall = time.time()
-        c = self.counters
-        c.rx_messages += 1
-        by_type = c.by_type
-        by_type[key] = by_type.get(key, 0) + 1
-        if framer is not None:
-            framer.vehicle_seen()       # as for any frame from the vehicle
-        try:
-            handler(decoded)
-        except Exception as e:  # as in _dispatch: a bug, not bad input
-            self._internal_error(f"the {key[3:]} handler", e)
-        log = self.log
-        if log.on_frame is not None:
-            log.defer(data, t_wall)
-        return True
