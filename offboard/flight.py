@@ -605,8 +605,9 @@ class Flight:
 
     def _preflight(self) -> None:
         """The parameters the flight depends on (the stack's :attr:`~FlightStack.preflight_params`:
-        ArduCopter's GUIDED options and hover thrust, PX4's MPC_THR_HOVER), fixed when asked (``fix_params``); refused before arming when they do not
-        fit; the hover thrust and the angle boost taken from them."""
+        ArduCopter's GUIDED options and hover thrust, PX4's MPC_THR_HOVER), fixed when asked
+        (``fix_params``); refused before arming when they do not fit; the hover thrust and the
+        angle boost taken from them."""
         stack = self.stack
         if not stack.preflight_params:
             return

@@ -7,7 +7,9 @@ session then waits, commanding nothing, until the vehicle is back *and* safe on 
 
 1. its HEARTBEAT arrives again (younger than :data:`HEARTBEAT_FRESH_S`),
 2. a state newer than the last one we used arrives,
-3. it says it is disarmed and not in OFFBOARD (it landed and disarmed by itself),
+3. it says it is disarmed, and on the ground when it reports a landed state (it landed and
+   disarmed by itself). Not its mode: PX4, disarmed after its failsafe's landing, shows OFFBOARD
+   again (the last mode asked for; UserModeIntention::onDisarm),
 
 and then runs the whole sequence again from the ground (streams re-requested, pre-stream, arm,
 OFFBOARD, take-off...). At most ``attempts`` flights more, each wait at most ``wait_s`` (s,
@@ -21,7 +23,7 @@ import threading
 import time
 from typing import Callable
 
-from .flight import ExitReason, Flight, FlightResult, Interrupt
+from .flight import LANDED_STATE_ON_GROUND, ExitReason, Flight, FlightResult, Interrupt
 from .link import Link
 
 RETRY_REASONS = frozenset({ExitReason.STALE_STATE, ExitReason.VEHICLE_LOST})
@@ -98,7 +100,7 @@ class Session:
                 self._stop.wait(POLL_S)
             st = link.status()
             hb_ok = st is not None and st.heartbeat_age_s < HEARTBEAT_FRESH_S
-            if fresh_state and hb_ok and not st.armed and st.mode != st.stack.offboard_mode:
+            if fresh_state and hb_ok and not st.armed and st.landed_state in (None, LANDED_STATE_ON_GROUND):
                 return ""
         st = link.status()
         if st is None or st.heartbeat_age_s >= HEARTBEAT_FRESH_S:
