@@ -19,7 +19,6 @@ Needs ``OFFBOARD_ARDUPILOT_SITL`` (ArduPilot's ``run-copter``).
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import tempfile
@@ -30,10 +29,10 @@ from typing import Any
 import numpy as np
 
 from bench.common import summarize, table
-from bench.px4_tracking import (POS_VEL_ACC_YAW_MASK, finish, fly_interleaved, offboard_run, summarise_runs,
-                                summary_rows, tilt_deg, times_below, track_figures, track_metrics)
+from bench.px4_tracking import (POS_VEL_ACC_YAW_MASK, chosen_controllers, finish, flight_plan, fly_interleaved,
+                                offboard_run, summarise_runs, summary_rows, tilt_deg, times_below, track_figures, track_metrics,
+                                tracking_parser)
 from offboard import trajectory as traj_mod
-from offboard.config import load_config
 from offboard.envelope import FlightConfig
 from offboard.link.ardupilot import GUIDED, LAND
 from offboard.sitl import ARDUPILOT, SitlInstance
@@ -136,30 +135,15 @@ def fly_guided(connection: str, sysid: int, fc: FlightConfig, spec: str, opts: d
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("--config", type=Path, default=CONFIG, help=f"vehicle file offboard flies (default {CONFIG})")
-    p.add_argument("--runs", type=int, default=3, help="flights per controller (default 3)")
-    p.add_argument("--controllers", default=",".join(CONTROLLERS),
-                   help=f"comma-separated subset of {', '.join(CONTROLLERS)} (default all)")
-    p.add_argument("--smoke", action="store_true", help="one run each; writes no result file unless --out")
-    p.add_argument("--json", action="store_true", help="print the result JSON on stdout")
-    p.add_argument("--out", type=Path, default=None, help="result file (default bench/results/ardupilot_tracking.json)")
+    p = tracking_parser(__doc__, CONTROLLERS)
     args = p.parse_args(argv)
-    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    bad = [c for c in controllers if c not in CONTROLLERS]
-    if bad or args.runs < 1:
-        print(f"ardupilot_tracking: --controllers takes {', '.join(CONTROLLERS)} (got {', '.join(bad)}); --runs >= 1",
-              file=sys.stderr)
+    controllers = chosen_controllers("ardupilot_tracking", args, CONTROLLERS)
+    if controllers is None:
         return 2
     if not os.environ.get(ARDUPILOT.env_var):
         print(f"ardupilot_tracking: {ARDUPILOT.env_var} is not set (ArduPilot's run-copter)", file=sys.stderr)
         return 2
-    cfg = load_config(args.config)
-    fc = FlightConfig.from_config(cfg)
-    spec = fc.trajectory
-    opts = fc.options_for(spec)
-    runs = 1 if args.smoke else args.runs
+    fc, spec, opts, runs = flight_plan(args)
     with SitlInstance(ARDUPILOT, params={"GUID_OPTIONS": 8}) as sitl, \
             tempfile.TemporaryDirectory(prefix="ardupilot-tracking-") as tmp:
         def fly(c: str, i: int) -> dict[str, Any]:

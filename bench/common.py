@@ -103,9 +103,10 @@ def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None)
     return 100.0 * (after[0] - before[0]) / (after[1] - before[1])
 
 
-def parser(description: str) -> argparse.ArgumentParser:
+def parser(description: str, smoke_help: str = "a run of seconds that checks the benchmark works"
+           ) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
-    p.add_argument("--smoke", action="store_true", help="a run of seconds that checks the benchmark works")
+    p.add_argument("--smoke", action="store_true", help=smoke_help)
     p.add_argument("--out", type=Path, default=None, metavar="FILE.json",
                    help=f"where to write the JSON (default {RESULTS_DIR}/NAME.json; with --smoke "
                         f"{SMOKE_DIR}/NAME.json, so a smoke run never replaces the committed results)")

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import summarize, table, write_result
+from bench.common import parser, summarize, table, write_result
 from offboard import trajectory as traj_mod
 from offboard.config import load_config
 from offboard.envelope import FlightConfig
@@ -386,28 +386,49 @@ def finish(name: str, doc: dict[str, Any], summary: dict[str, Any], out: Path | 
     return 0 if all(s["complete"] == s["runs"] for s in summary.values()) else 1
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+def tracking_parser(doc: str, controllers: tuple[str, ...]) -> argparse.ArgumentParser:
+    """The tracking benchmarks' parser (this one, bench.ardupilot_tracking): every benchmark's
+    --smoke and --out (bench.common.parser), help from the module docstring ``doc``; --config,
+    --runs, --controllers (a subset of ``controllers``) and --json."""
+    p = parser(doc.split("\n\n")[0], smoke_help="one flight per controller (minutes) that checks the benchmark works")
+    p.formatter_class, p.epilog = argparse.RawDescriptionHelpFormatter, doc.split("\n\n", 1)[1]
     p.add_argument("--config", type=Path, default=CONFIG, help=f"vehicle file offboard flies (default {CONFIG})")
     p.add_argument("--runs", type=int, default=3, help="flights per controller (default 3)")
-    p.add_argument("--controllers", default=",".join(CONTROLLERS),
-                   help=f"comma-separated subset of {', '.join(CONTROLLERS)} (default all)")
+    p.add_argument("--controllers", default=",".join(controllers),
+                   help=f"comma-separated subset of {', '.join(controllers)} (default all)")
+    p.add_argument("--json", action="store_true", help="print the result JSON on stdout")
+    return p
+
+
+def chosen_controllers(name: str, args: argparse.Namespace, controllers: tuple[str, ...]) -> list[str] | None:
+    """--controllers as a list, or None after one line on stderr when a name or --runs is wrong."""
+    chosen = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    bad = [c for c in chosen if c not in controllers]
+    if bad or args.runs < 1:
+        print(f"{name}: --controllers takes {', '.join(controllers)} (got {', '.join(bad)}); --runs >= 1",
+              file=sys.stderr)
+        return None
+    return chosen
+
+
+def flight_plan(args: argparse.Namespace) -> tuple[FlightConfig, Any, dict[str, Any], int]:
+    """What the tracking benchmarks fly: the file's [flight], its trajectory and the trajectory's
+    options, and the flights per controller (one with --smoke)."""
+    fc = FlightConfig.from_config(load_config(args.config))
+    return fc, fc.trajectory, fc.options_for(fc.trajectory), 1 if args.smoke else args.runs
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = tracking_parser(__doc__, CONTROLLERS)
     p.add_argument("--heavy", action="store_true",
                    help="PX4 with SIH_MASS=1.25 SIH_KDV=2.0 (25 %% heavier, twice the drag) against the same file")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="a PX4 parameter at boot")
-    p.add_argument("--smoke", action="store_true", help="one run each (about 3 minutes); writes no result file unless --out")
-    p.add_argument("--json", action="store_true", help="print the result JSON on stdout")
-    p.add_argument("--out", type=Path, default=None, help="result file (default bench/results/px4_tracking[_heavy].json)")
     args = p.parse_args(argv)
-    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    controllers = chosen_controllers("px4_tracking", args, CONTROLLERS)
+    if controllers is None:
+        return 2
     if any(not c.startswith("sim-") for c in controllers) and not os.environ.get("OFFBOARD_PX4_SITL"):
         print("px4_tracking: OFFBOARD_PX4_SITL is not set (the PX4 run-sih command)", file=sys.stderr)
-        return 2
-    bad = [c for c in controllers if c not in CONTROLLERS]
-    if bad or args.runs < 1:
-        print(f"px4_tracking: --controllers takes {', '.join(CONTROLLERS)} (got {', '.join(bad)}); --runs >= 1",
-              file=sys.stderr)
         return 2
     params: dict[str, float] = dict(HEAVY_PARAMS) if args.heavy else {}
     for item in args.param:
@@ -419,11 +440,7 @@ def main(argv: list[str] | None = None) -> int:
         if not sep or not name:
             print(f"px4_tracking: --param {item!r}: must be NAME=NUMBER", file=sys.stderr)
             return 2
-    cfg = load_config(args.config)
-    fc = FlightConfig.from_config(cfg)
-    spec = fc.trajectory
-    opts = fc.options_for(spec)
-    runs = 1 if args.smoke else args.runs
+    fc, spec, opts, runs = flight_plan(args)
 
     def fly(c: str, i: int) -> dict[str, Any]:
         if c == "px4":
